@@ -30,7 +30,7 @@ def _vit(width, depth, heads, mlp, patch, image_size, registers, layerscale, tim
 
 def _vlm_paper():
     return ml_collections.ConfigDict(dict(
-        kind="prismatic",
+        kind="prismatic",             # prismatic | standin (small stand-in with the same contract)
         checkpoint="",                # path to an HF-format OpenVLA checkpoint dir; "" = random init
         image_size=224,
         dino=_vit(1024, 24, 16, 4096, 14, 224, 4, True, DINOV2_ID),
@@ -50,6 +50,7 @@ def _vlm_paper():
 
 def _vlm_tiny():
     c = _vlm_paper()
+    c.kind = "standin"   # until the Prismatic VLM lands, tiny runs the stand-in with the same contract
     c.image_size = 32
     c.dino = _vit(32, 3, 2, 64, 8, 32, 4, True, "tiny-dinov2")
     c.siglip = _vit(48, 3, 2, 96, 8, 32, 0, False, "tiny-siglip")
@@ -75,13 +76,13 @@ def _vlm_small():
     return c
 
 
-def _pen(width, map_size, grid):
+def _pen(width, map_size, grid, conv_channels=(64, 128, 128)):
     return ml_collections.ConfigDict(dict(
         encoder="pen",               # ablation: pen | mlp (DP3) | pointnet
         anchor="ee",                 # ablation: ee (token nearest the origin) | max | mean
         pos_encoding="rope3d",       # ablation: rope3d | learned1d
         map_size=map_size,           # point map is map_size x map_size (224 paper)
-        conv_channels=(64, 128, 128),
+        conv_channels=conv_channels,
         conv_kernel=7,
         grid=grid,                   # tokens = grid x grid after adaptive max pool (16 paper)
         width=width,                 # token width C (4096 paper)
@@ -91,6 +92,7 @@ def _pen(width, map_size, grid):
         mlp_ratio=4,
         rope_base=100.0,             # 3D RoPE wavelength base for coordinates in metres
         rope_scale=100.0,            # coordinates are multiplied by this before rotation (cm)
+        baseline_stride=4 if map_size >= 128 else 2,  # mlp/pointnet read every k-th pixel of the map
     ))
 
 
@@ -120,7 +122,7 @@ def get_config(arg: str = "paper") -> ml_collections.ConfigDict:
     m = c.model = ml_collections.ConfigDict()
     small = arg == "small"
     m.vlm = _vlm_tiny() if tiny else _vlm_small() if small else _vlm_paper()
-    m.pen = (_pen(width=64, map_size=64, grid=4) if tiny else
+    m.pen = (_pen(width=64, map_size=64, grid=4, conv_channels=(16, 32, 32)) if tiny else
              _pen(width=384, map_size=64, grid=8) if small else
              _pen(width=4096, map_size=224, grid=16))
     m.dit = _dit("tiny" if tiny else "S" if small else "B")
@@ -152,6 +154,26 @@ def get_config(arg: str = "paper") -> ml_collections.ConfigDict:
     data.workspace_min = (-1.0, -1.0, -1.0)   # crop of the point map in the EE frame (metres)
     data.workspace_max = (1.0, 1.0, 1.0)
     data.far_clip = 3.0               # depth beyond this is invalid (metres)
+    data.features = ml_collections.ConfigDict(dict(   # role -> RLDS feature path ("steps/..." = per step)
+        image="steps/observation/image",                # main-camera RGB
+        depth="steps/observation/depth",                # metres along the optical axis
+        intrinsics="steps/observation/camera_intrinsics",   # K [3,3] of the depth image
+        extrinsics="steps/observation/camera_extrinsics",   # camera-to-base [4,4], OpenCV axes
+        ee_pos="steps/observation/state[0:3]",          # end-effector position in the base frame
+        ee_rot="steps/observation/state[3:6]",          # end-effector orientation (only for point_frame ee_pose)
+        ee_rot_format="euler_xyz",                      # euler_xyz (R = Rz Ry Rx) | axis_angle (OpenVLA LIBERO)
+        action="steps/action",                          # [7]: 6 deltas + gripper (last)
+        instruction="steps/language_instruction",       # string, per step or per episode
+        model_state=(),                                 # paths concatenated into batch['state'] (ManiSkill2)
+    ))
+    data.split = "train"              # TFDS split to read
+    data.depth_scale = 1.0            # stored depth x this = metres (e.g. 0.001 for millimetres)
+    data.gripper_close_is_max = True  # raw gripper: larger value = close (LIBERO/generated: +1 close, -1 open)
+    data.stats_dir = ""               # where statistics JSON is cached; "" = beside the dataset
+    data.points_in_pipeline = True    # point maps in tf.data (else pipeline.points_on_device on the batch)
+    data.prompt_template = "In: What action should the robot take to {instruction}?\nOut:"  # OpenVLA prompt
+    data.num_parallel_calls = -1      # tf.data map parallelism (-1 = AUTOTUNE)
+    data.prefetch = 2                 # batches prefetched by tf.data
 
     # ---- training ----
     t = c.train = ml_collections.ConfigDict()

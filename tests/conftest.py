@@ -1,4 +1,4 @@
-"""Shared test setup: CPU JAX, and tiny configs/models built once per session (compiles dominate)."""
+"""Shared test setup: CPU JAX, and the tiny config/model/params built once per session (compiles dominate)."""
 
 import os
 
@@ -12,3 +12,22 @@ import pytest  # noqa: E402
 def tiny_config():
     from configs import libero
     return libero.get_config("tiny")
+
+
+@pytest.fixture(scope="session")
+def tiny_batch(tiny_config):
+    import jax.numpy as jnp
+    from geovla_jax.data.synthetic import synthetic_batch
+    return {k: jnp.asarray(v) for k, v in synthetic_batch(tiny_config, 4, seed=0).items()}
+
+
+@pytest.fixture(scope="session")
+def tiny_model(tiny_config, tiny_batch):
+    """(model, params) of the tiny GeoVLA, with a non-zero output head so gradients reach every expert."""
+    import jax
+    from geovla_jax.models.geovla import GeoVLA, init_params
+    model = GeoVLA(tiny_config.model)
+    params = jax.jit(lambda r: init_params(model, tiny_config, r, tiny_batch))(jax.random.PRNGKey(0))
+    head = params["params"]["action_expert"]["head"]
+    head["kernel"] = 0.02 * jax.random.normal(jax.random.PRNGKey(1), head["kernel"].shape)
+    return model, params

@@ -1,0 +1,157 @@
+"""GeoVLA = VLM (F_VL) + point encoder (F_P) + 3D-enhanced action expert, with its loss and sampler.
+
+The VLM and point encoder run once per sample; the action expert runs once per diffusion draw
+(`repeated_steps`) and once per DDIM step, so `encode` and `denoise` are separate methods and the
+training loss / sampler call them through `model.apply(..., method=...)`.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import flax.linen as nn
+
+from geovla_jax import diffusion
+from geovla_jax.models.dit import ActionExpert, MODE_FULL, MODE_GEO_ONLY, MODE_NAMES, MODE_VL_ONLY
+from geovla_jax.models.pen import make_point_encoder
+
+DINO_MEAN, DINO_STD = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)
+SIGLIP_MEAN = SIGLIP_STD = (0.5, 0.5, 0.5)
+
+
+def image_to_pixel_values(image):
+    """uint8 RGB [B,H,W,3] -> [B,H,W,6]: DINOv2-normalised ‖ SigLIP-normalised (Prismatic's input)."""
+    x = image.astype(jnp.float32) / 255.0
+    dino = (x - jnp.array(DINO_MEAN)) / jnp.array(DINO_STD)
+    siglip = (x - jnp.array(SIGLIP_MEAN)) / jnp.array(SIGLIP_STD)
+    return jnp.concatenate([dino, siglip], axis=-1)
+
+
+def make_vlm(config, dtype):
+    if config.kind == "standin":
+        from geovla_jax.models.standin_vlm import StandinVLM
+        return StandinVLM(config, dtype, name="vlm")
+    if config.kind == "prismatic":
+        from geovla_jax.models.prismatic import PrismaticVLM
+        return PrismaticVLM(config, dtype, name="vlm")
+    raise ValueError(f"model.vlm.kind must be 'prismatic' or 'standin', got {config.kind!r}")
+
+
+class GeoVLA(nn.Module):
+    config: object  # config.model
+
+    def setup(self):
+        c = self.config
+        dtype = jnp.dtype(c.compute_dtype)
+        self.vlm = make_vlm(c.vlm, dtype)
+        self.point_encoder = make_point_encoder(c.pen, dtype, name="pen") if c.use_point_branch else None
+        self.action_expert = ActionExpert(c.dit, c.action_dim, c.chunk, c.state_dim, dtype, name="action_expert")
+
+    def encode(self, batch, modes):
+        """(F_VL [B, D_llm], F_P [B, C]) with the dropped modality's input masked per `modes`."""
+        pixel_values = image_to_pixel_values(batch["image"])
+        vision_mask = modes != MODE_GEO_ONLY
+        out = self.vlm(pixel_values, batch["input_ids"], batch["attention_mask"], vision_mask)
+        f_vl = out["cognition"]
+        b = modes.shape[0]
+        if self.point_encoder is None:
+            return f_vl, jnp.zeros((b, self.config.pen.width), f_vl.dtype)
+        valid = batch["point_valid"] & (modes != MODE_VL_ONLY)[:, None, None]
+        return f_vl, self.point_encoder(batch["points"], valid)
+
+    def denoise(self, x_t, t, f_vl, f_geo, modes, uncond, state=None):
+        return self.action_expert(x_t, t, f_vl, f_geo, modes, uncond, state)
+
+    def __call__(self, batch, x_t, t, modes, uncond):
+        f_vl, f_geo = self.encode(batch, modes)
+        return self.denoise(x_t, t, f_vl, f_geo, modes, uncond, batch.get("state"))
+
+
+def sample_modes(rng, config, batch_size: int):
+    """Per-sample modality mode [B] drawn with config.model.mode_probs (vl_only for the 2D baseline)."""
+    m = config.model
+    if not m.use_point_branch:
+        return jnp.full((batch_size,), MODE_VL_ONLY, jnp.int32)
+    probs = jnp.asarray(m.mode_probs, jnp.float32)
+    return jax.random.choice(rng, 3, (batch_size,), p=probs / probs.sum()).astype(jnp.int32)
+
+
+def inference_modes(config, batch_size: int):
+    mode = MODE_FULL if config.model.use_point_branch else MODE_VL_ONLY
+    return jnp.full((batch_size,), mode, jnp.int32)
+
+
+def compute_loss(model: GeoVLA, params, batch, rng, config, modes=None):
+    """ε-prediction loss with `repeated_steps` (t, ε) draws per sample; returns (loss, metrics).
+
+    `modes` [B] overrides the random modality draw (tests use it to isolate experts).
+    """
+    m, d = config.model, config.diffusion
+    b = batch["actions"].shape[0]
+    r = d.repeated_steps
+    rng_mode, rng_cfg, rng_t, rng_eps = jax.random.split(rng, 4)
+    if modes is None:
+        modes = sample_modes(rng_mode, config, b)
+    uncond = jax.random.bernoulli(rng_cfg, m.cfg_dropout, (b,))
+    f_vl, f_geo = model.apply(params, batch, modes, method=GeoVLA.encode)
+
+    sched = diffusion.make_schedule(d.num_train_steps, d.schedule)
+    rep = lambda x: None if x is None else jnp.repeat(x, r, axis=0)
+    actions, mask = rep(batch["actions"]), rep(batch["action_mask"])
+    t = diffusion.sample_timesteps(rng_t, sched, (b * r,))
+    eps = jax.random.normal(rng_eps, actions.shape, jnp.float32)
+    x_t = diffusion.add_noise(sched, actions, eps, t)
+    eps_pred, aux = model.apply(params, x_t, t, rep(f_vl), rep(f_geo), rep(modes), rep(uncond),
+                                rep(batch.get("state")), method=GeoVLA.denoise)
+    diff_loss = diffusion.epsilon_loss(eps_pred, eps, mask)
+    loss = diff_loss + (m.dit.load_balance_weight * aux if m.dit.routing == "dynamic" else 0.0)
+
+    per_sample = (jnp.square(eps_pred - eps) * mask[..., None]).sum((1, 2)) / jnp.maximum(
+        mask.sum(1) * eps.shape[-1], 1)
+    metrics = {"loss": loss, "diffusion_loss": diff_loss, "router_aux": aux}
+    rmodes = rep(modes)
+    for i, name in enumerate(MODE_NAMES):
+        sel = (rmodes == i).astype(jnp.float32)
+        metrics[f"loss_{name}"] = (per_sample * sel).sum() / jnp.maximum(sel.sum(), 1.0)
+        metrics[f"frac_{name}"] = sel.mean()
+    return loss, metrics
+
+
+def sample_actions(model: GeoVLA, params, batch, rng, config, num_steps=None, cfg_scale=None, modes=None):
+    """DDIM (η = 0) with classifier-free guidance -> normalised actions [B, T, A] in [-1, 1]."""
+    m, d = config.model, config.diffusion
+    num_steps = d.num_inference_steps if num_steps is None else num_steps
+    cfg_scale = m.cfg_scale if cfg_scale is None else cfg_scale
+    b = batch["image"].shape[0]
+    modes = inference_modes(config, b) if modes is None else modes
+    f_vl, f_geo = model.apply(params, batch, modes, method=GeoVLA.encode)
+    state = batch.get("state")
+    sched = diffusion.make_schedule(d.num_train_steps, d.schedule)
+    guided = cfg_scale != 1.0
+    cat = lambda x: None if x is None else jnp.concatenate([x, x], axis=0)
+    if guided:  # conditional and unconditional halves in one call
+        f_vl2, f_geo2, modes2, state2 = cat(f_vl), cat(f_geo), cat(modes), cat(state)
+        uncond2 = jnp.concatenate([jnp.zeros((b,), bool), jnp.ones((b,), bool)])
+
+    def eps_fn(x, t):
+        if not guided:
+            eps, _ = model.apply(params, x, t, f_vl, f_geo, modes, jnp.zeros((b,), bool), state,
+                                 method=GeoVLA.denoise)
+            return eps
+        eps, _ = model.apply(params, cat(x), cat(t), f_vl2, f_geo2, modes2, uncond2, state2,
+                             method=GeoVLA.denoise)
+        cond, unc = eps[:b], eps[b:]
+        return unc + cfg_scale * (cond - unc)
+
+    x_T = jax.random.normal(rng, (b, m.chunk, m.action_dim), jnp.float32)
+    return jnp.clip(diffusion.ddim_sample(eps_fn, x_T, sched, num_steps), -1.0, 1.0)
+
+
+def init_params(model: GeoVLA, config, rng, batch):
+    """Initialise from a batch (only its shapes matter); jit- and eval_shape-friendly."""
+    b = batch["image"].shape[0]
+    m = config.model
+    x = jnp.zeros((b, m.chunk, m.action_dim), jnp.float32)
+    t = jnp.zeros((b,), jnp.int32)
+    modes = jnp.zeros((b,), jnp.int32)
+    return model.init(rng, batch, x, t, modes, jnp.zeros((b,), bool))
