@@ -33,13 +33,18 @@ def dataset_stats(stats: dict) -> dict:
     return entries[0]
 
 
-def normalize_actions(actions, stats):
-    """Raw actions [..., D] -> [-1, 1] (deltas clipped, gripper exactly +-1)."""
+def _bounds(actions, stats):
+    """(xp, stats entry, actions as float32, q01 [D], q99 [D]) for the array library of `actions`."""
     s = dataset_stats(stats)
     xp = _xp(actions)
     low = xp.asarray(s["action"]["q01"], dtype=xp.float32)
     high = xp.asarray(s["action"]["q99"], dtype=xp.float32)
-    actions = xp.asarray(actions, dtype=xp.float32)
+    return xp, s, xp.asarray(actions, dtype=xp.float32), low, high
+
+
+def normalize_actions(actions, stats):
+    """Raw actions [..., D] -> [-1, 1] (deltas clipped, gripper exactly +-1)."""
+    xp, s, actions, low, high = _bounds(actions, stats)
     if actions.shape[-1] != low.shape[-1]:
         raise ValueError(f"normalize_actions: actions have {actions.shape[-1]} dims, statistics {low.shape[-1]}")
     span = high - low
@@ -53,11 +58,7 @@ def normalize_actions(actions, stats):
 
 def unnormalize_actions(actions, stats):
     """Normalised actions [..., D] -> raw units; gripper > 0 -> the dataset's close value, else open."""
-    s = dataset_stats(stats)
-    xp = _xp(actions)
-    low = xp.asarray(s["action"]["q01"], dtype=xp.float32)
-    high = xp.asarray(s["action"]["q99"], dtype=xp.float32)
-    actions = xp.asarray(actions, dtype=xp.float32)
+    xp, s, actions, low, high = _bounds(actions, stats)
     raw = (xp.clip(actions, -1.0, 1.0) + 1) / 2 * (high - low) + low
     grip = xp.where(actions[..., -1] > 0, s["gripper"]["close"], s["gripper"]["open"]).astype(xp.float32)
     return xp.concatenate([raw[..., :-1], grip[..., None]], axis=-1)
