@@ -128,7 +128,7 @@ def make_tokenizer(vlm_config_or_path, *, prompt_template: str = OPENVLA_PROMPT,
     vlm = vlm_config_or_path
     llm = vlm.llm
     checkpoint = vlm.get("checkpoint", "") if hasattr(vlm, "get") else getattr(vlm, "checkpoint", "")
-    if checkpoint:
+    if checkpoint and str(checkpoint).lower() != "none":   # "" / "none" = random init, no tokenizer.model
         tok = SentencePieceTokenizer(os.path.join(checkpoint, "tokenizer.model"), pad_id=llm.pad_id, **kwargs)
     else:
         tok = ByteTokenizer(**kwargs)
