@@ -27,7 +27,7 @@ IMG = 32
 DINO_ARGS = dict(patch_size=8, embed_dim=32, depth=3, num_heads=2, mlp_ratio=2.0)
 SIGLIP_ARGS = dict(patch_size=8, embed_dim=48, depth=3, num_heads=2, mlp_ratio=2.0)
 TEXT = dict(model_type="llama", vocab_size=320, hidden_size=64, intermediate_size=128, num_hidden_layers=2,
-            num_attention_heads=4, num_key_value_heads=2, rms_norm_eps=1e-5)
+            num_attention_heads=4, num_key_value_heads=2, rms_norm_eps=1e-5, rope_theta=500.0)
 
 
 def _randomize(module, gen):

@@ -48,7 +48,7 @@ class ViTBlock(nn.Module):
     dtype: jnp.dtype
 
     @nn.compact
-    def __call__(self, x, _=None):
+    def __call__(self, x):
         b, n, d = x.shape
         hd = d // self.heads
         dense = lambda f, name: nn.Dense(f, dtype=self.dtype, name=name)

@@ -102,7 +102,13 @@ def vlm_config_from_openvla(cfg: dict, base: Optional[ml_collections.ConfigDict]
     if text.get("rope_scaling"):
         raise CheckpointError(f"config.json: text_config.rope_scaling {text['rope_scaling']!r} is not supported")
     tc.update({k: v for k, v in text.items() if k in LLAMA2_7B and v is not None})
+    rope = text.get("rope_parameters") or {}          # transformers >= 5 nests rope_theta here
+    if rope.get("rope_type", "default") != "default":
+        raise CheckpointError(f"config.json: text_config.rope_parameters {rope!r} is not plain RoPE")
+    tc["rope_theta"] = rope.get("rope_theta", tc["rope_theta"])
     heads = int(tc["num_attention_heads"])
+    if text.get("head_dim") not in (None, int(tc["hidden_size"]) // heads):
+        raise CheckpointError(f"config.json: text_config.head_dim {text['head_dim']} != hidden_size / heads")
     vocab = int(tc["vocab_size"])
 
     c = ml_collections.ConfigDict(base.to_dict()) if base is not None else _default_base()
