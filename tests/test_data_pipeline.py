@@ -26,7 +26,7 @@ def data_dir(tmp_path_factory):
                                    depth_shape=(SIZE, SIZE), image_encoding="png")
     other = [make_episode(10 + i, 6) for i in range(3)]
     rlds_writer.write_rlds_dataset(other, data_dir=root, name="other", image_shape=(SIZE, SIZE, 3),
-                                   depth_shape=(SIZE, SIZE), image_encoding="jpeg")
+                                   depth_shape=(SIZE, SIZE), image_encoding="jpeg", depth_encoding="zlib")
     return str(root)
 
 

@@ -4,7 +4,8 @@ Both paths follow `geovla_jax.geometry.depth_to_points` + `crop_workspace` (DESI
 same pixels when the depth image is larger or smaller than the map: nearest-neighbour rows/cols
 `floor((i + 0.5) * H / P)`, each point back-projected from its *source* pixel (u, v), so resizing never
 bends geometry. Invalid points (non-finite, <= 0, beyond far clip, outside the workspace, or non-finite
-after the transform) are 0 with valid False; never NaN.
+after the transform; in tf a frame with non-finite camera parameters is wholly invalid) are 0
+with valid False; never NaN.
 
 Which path the trainer uses: `config.data.points_in_pipeline` (default True) puts `points`/`point_valid`
 in the batch; if False the batch carries raw `depth`/`intrinsics`/`extrinsics`/`ee_pos`/`ee_rot` and the
@@ -48,28 +49,45 @@ def rotation_tf(angles, fmt: str):
 
 def points_tf(depth, intrinsics, extrinsics, ee_pos, ee_rot=None, *, size: int, frame: str = "ee_translation",
               far_clip: float = 3.0, workspace_min=(-1.0,) * 3, workspace_max=(1.0,) * 3):
-    """tf twin of depth_to_points + crop_workspace for one frame: depth [H, W] -> ([P,P,3], [P,P])."""
+    """tf twin of depth_to_points + crop_workspace for one frame: depth [H, W] -> ([P,P,3], [P,P]).
+
+    Written per coordinate plane: with a = (u - cx) / fx and b = (v - cy) / fy, the point is
+    z * (R a_u + R b_v + R_z) + t, so each output plane is z times an outer sum of two vectors, which
+    is several times faster in tf than stacking [P,P,3] tensors and an einsum.
+    """
     import tensorflow as tf
 
     height, width = depth.shape
     rows, cols = sample_indices(height, size), sample_indices(width, size)
-    depth = tf.gather(tf.gather(tf.cast(depth, tf.float32), rows, axis=0), cols, axis=1)
+    depth = tf.cast(depth, tf.float32)
+    if height != size or not (rows == np.arange(size)).all():
+        depth = tf.gather(depth, rows, axis=0)
+    if width != size or not (cols == np.arange(size)).all():
+        depth = tf.gather(depth, cols, axis=1)
     valid = tf.math.is_finite(depth) & (depth > 0) & (depth < far_clip)
     z = tf.where(valid, depth, 0.0)
     k = tf.cast(intrinsics, tf.float32)
-    u = tf.constant(cols, tf.float32)[None, :]
-    v = tf.constant(rows, tf.float32)[:, None]
-    cam = tf.stack([(u - k[0, 2]) * z / k[0, 0], (v - k[1, 2]) * z / k[1, 1], z], axis=-1)
+    a = (tf.constant(cols, tf.float32) - k[0, 2]) / k[0, 0]           # [P] per column
+    b = (tf.constant(rows, tf.float32) - k[1, 2]) / k[1, 1]           # [P] per row
     ext = tf.cast(extrinsics, tf.float32)
-    rel = tf.einsum("ij,hwj->hwi", ext[:3, :3], cam) + (ext[:3, 3] - tf.cast(ee_pos, tf.float32))
+    rot, trans = ext[:3, :3], ext[:3, 3] - tf.cast(ee_pos, tf.float32)
     if frame == "ee_pose":
-        rel = tf.einsum("ji,hwj->hwi", tf.cast(ee_rot, tf.float32), rel)   # R^T (p - t)
+        ee_t = tf.transpose(tf.cast(ee_rot, tf.float32))              # R_ee^T (R p + t - ee)
+        rot, trans = ee_t @ rot, tf.linalg.matvec(ee_t, trans)
     elif frame != "ee_translation":
         raise ValueError(f"model.point_frame must be 'ee_translation' or 'ee_pose', got {frame!r}")
-    inside = tf.reduce_all((rel >= tf.constant(workspace_min, tf.float32))
-                           & (rel <= tf.constant(workspace_max, tf.float32)), axis=-1)
-    valid = valid & inside & tf.reduce_all(tf.math.is_finite(rel), axis=-1)
-    return tf.where(valid[..., None], rel, 0.0), valid
+    # z is finite (0 where invalid), so a point is non-finite only through non-finite camera parameters:
+    # checked once on the small tensors (a frame with a broken K or extrinsics is wholly invalid).
+    finite = (tf.reduce_all(tf.math.is_finite(a)) & tf.reduce_all(tf.math.is_finite(b))
+              & tf.reduce_all(tf.math.is_finite(rot)) & tf.reduce_all(tf.math.is_finite(trans)))
+    valid = valid & finite
+    planes = []
+    for c in range(3):
+        coeff = rot[c, 0] * a[None, :] + (rot[c, 1] * b + rot[c, 2])[:, None]
+        plane = coeff * z + trans[c]
+        valid = valid & (plane >= workspace_min[c]) & (plane <= workspace_max[c])
+        planes.append(plane)
+    return tf.where(valid[..., None], tf.stack(planes, axis=-1), 0.0), valid
 
 
 def points_on_device(raw_batch: dict, config) -> dict:

@@ -8,6 +8,7 @@ geovla RLDS format (one TFDS example = one episode; split 'train'):
   steps: tfds.features.Dataset, one element per control step (T steps), each
     observation/image              uint8   [H, W, 3]  main-camera RGB (encoded: 'jpeg' or 'png')
     observation/depth              float32 [H', W']   metres along the optical axis; NaN/inf/<=0 = no return
+                                                      (stored as raw bytes, or zlib: `depth_encoding`)
     observation/camera_intrinsics  float32 [3, 3]     pinhole K of the depth image, (u, v) = (col, row)
     observation/camera_extrinsics  float32 [4, 4]     camera-to-base transform, OpenCV camera axes
                                                       (x right, y down, z forward)
@@ -47,14 +48,15 @@ class EpisodeFormatError(ValueError):
 
 
 def rlds_features(image_shape, depth_shape, *, state_dim: int = STATE_DIM, action_dim: int = ACTION_DIM,
-                  image_encoding: str = "jpeg", observation_extras: Mapping[str, tuple] | None = None):
+                  image_encoding: str = "jpeg", depth_encoding: str = "bytes",
+                  observation_extras: Mapping[str, tuple] | None = None):
     """The tfds FeaturesDict of the geovla RLDS format (shapes per step)."""
     import tensorflow_datasets as tfds
 
     feats = tfds.features
     obs = {
         "image": feats.Image(shape=tuple(image_shape), dtype=np.uint8, encoding_format=image_encoding),
-        "depth": feats.Tensor(shape=tuple(depth_shape), dtype=np.float32),
+        "depth": feats.Tensor(shape=tuple(depth_shape), dtype=np.float32, encoding=depth_encoding),
         "camera_intrinsics": feats.Tensor(shape=(3, 3), dtype=np.float32),
         "camera_extrinsics": feats.Tensor(shape=(4, 4), dtype=np.float32),
         "state": feats.Tensor(shape=(state_dim,), dtype=np.float32),
@@ -173,13 +175,16 @@ def encode_episode(episode: Mapping, index: int, *, image_shape, depth_shape, st
 
 def write_rlds_dataset(episodes: Iterable[dict], *, data_dir, name: str, version: str = "1.0.0",
                        image_shape, depth_shape, state_dim: int = STATE_DIM, action_dim: int = ACTION_DIM,
-                       image_encoding: str = "jpeg", observation_extras: Mapping[str, tuple] | None = None,
+                       image_encoding: str = "jpeg", depth_encoding: str = "bytes",
+                       observation_extras: Mapping[str, tuple] | None = None,
                        split: str = "train", description: str | None = None) -> str:
     """Write `episodes` (streamed, one at a time) as TFDS dataset `name`; returns its directory.
 
     The result reads with `tfds.builder_from_directory(path)` or `tfds.builder(name, data_dir=data_dir)`.
     Episode order on disk is the iteration order (TFDS's key shuffling is off), so the trainer's seeded
     shuffle is the only randomness. `image_encoding='png'` keeps pixels exact (jpeg is smaller, faster).
+    `depth_encoding`: 'bytes' (raw float32, fastest to read), 'zlib' (lossless, smaller on disk and in the
+    shuffle buffer, slower to read) or 'none' (a float list per pixel, slowest to parse).
     Raises EpisodeFormatError naming the episode and field when one is malformed, ValueError if no episodes.
     """
     import tensorflow_datasets as tfds
@@ -188,6 +193,8 @@ def write_rlds_dataset(episodes: Iterable[dict], *, data_dir, name: str, version
         raise ValueError(f"write_rlds_dataset: image_encoding must be 'jpeg' or 'png', got {image_encoding!r}")
     if len(tuple(image_shape)) != 3 or tuple(image_shape)[-1] != 3:
         raise ValueError(f"write_rlds_dataset: image_shape must be (H, W, 3), got {tuple(image_shape)}")
+    if depth_encoding not in ("bytes", "zlib", "none"):
+        raise ValueError(f"write_rlds_dataset: depth_encoding must be bytes, zlib or none, got {depth_encoding!r}")
     if len(tuple(depth_shape)) != 2:
         raise ValueError(f"write_rlds_dataset: depth_shape must be (H, W), got {tuple(depth_shape)}")
     count = [0]
@@ -205,7 +212,8 @@ def write_rlds_dataset(episodes: Iterable[dict], *, data_dir, name: str, version
     builder = tfds.dataset_builders.store_as_tfds_dataset(
         name=name, version=version, data_dir=os.fspath(data_dir),
         features=rlds_features(image_shape, depth_shape, state_dim=state_dim, action_dim=action_dim,
-                               image_encoding=image_encoding, observation_extras=observation_extras),
+                               image_encoding=image_encoding, depth_encoding=depth_encoding,
+                               observation_extras=observation_extras),
         split_datasets={split: examples()},
         description=description or "geovla RLDS format (see geovla_jax/data/rlds_writer.py)",
         disable_shuffling=True,

@@ -57,3 +57,12 @@ def synthetic_batches(config, batch_size: int, seed: int = 0):
     while True:
         yield synthetic_batch(config, batch_size, seed=seed * 1_000_003 + step)
         step += 1
+
+
+def synthetic_statistics(config) -> dict:
+    """Statistics under which synthetic actions are already normalised ([-1, 1], gripper ±1)."""
+    dim = config.model.action_dim
+    ones = [1.0] * dim
+    entry = {"action": {"q01": [-1.0] * dim, "q99": ones, "mean": [0.0] * dim, "std": ones},
+             "gripper": {"open": -1.0, "close": 1.0}, "num_frames": 0}
+    return {"synthetic": entry}

@@ -6,7 +6,8 @@ Sequence layout (DESIGN §2), identical in training and at inference:
   Llama-2), which OpenVLA appends after the prompt; EOS closes the sequence as in DESIGN §2, so the
   cognition feature (hidden state at the last real token) sits on EOS. pad = the config's pad id
   (32000: OpenVLA's added pad token) or, from a bare path, the vocabulary size.
-- Byte tokenizer (no checkpoint): 0 unk, 1 BOS, 2 EOS, byte b -> b + 3, pad 259; no suffix.
+- Byte tokenizer (no checkpoint): 0 unk, 1 BOS, 2 EOS, byte b -> b + 3, pad 259 (or the config's pad id,
+  e.g. 32000 for a random-init paper-size model); no suffix.
 `encode_batch` right-pads to max_len; a longer sequence is cut at max_len (BOS kept, the tail and EOS
 dropped) with one logged warning, or raises if truncate=False.
 """
@@ -78,8 +79,14 @@ class PromptTokenizer:
 class ByteTokenizer(PromptTokenizer):
     """UTF-8 bytes as tokens (ids b + 3), for tiny configs with no checkpoint."""
 
-    bos_id, eos_id, unk_id, pad_id = 1, 2, 0, 259
-    vocab_size = 260
+    bos_id, eos_id, unk_id = 1, 2, 0
+    vocab_size = 259
+
+    def __init__(self, pad_id: int = 259, **kwargs):
+        super().__init__(**kwargs)
+        if 1 <= pad_id < self.vocab_size:
+            raise ValueError(f"tokenizer: byte tokenizer cannot pad with {pad_id}: ids 1..258 are BOS/EOS/bytes")
+        self.pad_id = int(pad_id)
 
     def _encode_text(self, text: str) -> list[int]:
         return [b + 3 for b in text.encode("utf-8")]
@@ -131,9 +138,7 @@ def make_tokenizer(vlm_config_or_path, *, prompt_template: str = OPENVLA_PROMPT,
     if checkpoint and str(checkpoint).lower() != "none":   # "" / "none" = random init, no tokenizer.model
         tok = SentencePieceTokenizer(os.path.join(checkpoint, "tokenizer.model"), pad_id=llm.pad_id, **kwargs)
     else:
-        tok = ByteTokenizer(**kwargs)
-        if llm.pad_id != tok.pad_id:
-            raise ValueError(f"tokenizer: byte tokenizer pads with {tok.pad_id}, config llm.pad_id is {llm.pad_id}")
+        tok = ByteTokenizer(pad_id=llm.pad_id, **kwargs)
     if max(tok.vocab_size, tok.pad_id + 1) > llm.vocab_size:
         raise ValueError(f"tokenizer: ids up to {max(tok.vocab_size - 1, tok.pad_id)} do not fit "
                          f"llm.vocab_size={llm.vocab_size}")

@@ -1,0 +1,107 @@
+"""Frames/s of the whole RLDS input pipeline on this machine (goal: >= 300 frames/s at 224 px).
+
+Writes a geovla-RLDS dataset of textured 224 px frames (JPEG RGB, float32 depth) once, then times
+`pipeline.make_train_iterator` batches after a warm-up, with the point map computed in tf.data
+(`points_in_pipeline=True`) and, for comparison, raw depth fields + `point_maps.points_on_device`
+jitted on this CPU. Prints the setup and one line per mode: wall-clock frames/s and CPU-ms per frame (process CPU time,
+all threads; steadier than frames/s when other jobs share the cores).
+
+  python bench/loader.py [--episodes 40 --steps 50 --batch 32 --batches 40 --size 224 --dir /tmp/geovla_bench]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from geovla_jax.data import toy_episodes  # noqa: E402
+
+
+def textured_episode(index: int, steps: int, size: int) -> dict:
+    """A toy episode with photo-like images (gradients + noise, so JPEG costs what a camera frame costs)."""
+    ep = toy_episodes.make_episode(index, steps, size=size)
+    rng = np.random.default_rng(index)
+    yy, xx = np.mgrid[0:size, 0:size].astype(np.float32)
+    base = np.stack([xx, yy, (xx + yy) / 2], -1) * (255.0 / size)
+    noise = rng.normal(0, 12, (steps, size, size, 3))
+    ep["steps"]["observation"]["image"] = np.clip(base[None] + noise, 0, 255).astype(np.uint8)
+    depth = 0.8 + 0.3 * (yy / size) + rng.normal(0, 0.002, (steps, size, size))
+    ep["steps"]["observation"]["depth"] = depth.astype(np.float32)
+    return ep
+
+
+def ensure_dataset(root: str, episodes: int, steps: int, size: int, depth_encoding: str) -> str:
+    from geovla_jax.data import rlds_writer
+
+    name = f"bench{size}_{episodes}x{steps}_{depth_encoding}"
+    if not os.path.isdir(os.path.join(root, name)):
+        rlds_writer.write_rlds_dataset((textured_episode(i, steps, size) for i in range(episodes)), data_dir=root,
+                                       name=name, image_shape=(size, size, 3), depth_shape=(size, size),
+                                       depth_encoding=depth_encoding)
+    return name
+
+
+def measure(config, batches: int, on_device: bool):
+    import jax
+
+    from geovla_jax.data import pipeline, point_maps
+
+    it = pipeline.make_train_iterator(config, seed=0, process_index=0, process_count=1)
+    to_points = jax.jit(lambda b: point_maps.points_on_device(b, config)) if on_device else None
+
+    def step():
+        batch = next(it)
+        if to_points is not None:
+            raw = {k: batch.pop(k) for k in point_maps.RAW_KEYS}
+            out = to_points(raw)
+            jax.block_until_ready(out)
+        return len(batch["image"])
+
+    for _ in range(5):      # warm-up: fills the shuffle buffer's start, autotunes, compiles
+        step()
+    start, cpu, frames = time.perf_counter(), time.process_time(), 0
+    for _ in range(batches):
+        frames += step()
+    return frames / (time.perf_counter() - start), 1000 * (time.process_time() - cpu) / frames
+
+
+def main():
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--episodes", type=int, default=40)
+    parser.add_argument("--steps", type=int, default=50)
+    parser.add_argument("--batch", type=int, default=32)
+    parser.add_argument("--batches", type=int, default=40)
+    parser.add_argument("--size", type=int, default=224)
+    parser.add_argument("--dir", default="/tmp/geovla_bench")
+    parser.add_argument("--modes", default="pipeline,device")
+    parser.add_argument("--depth-encoding", default="bytes", choices=("bytes", "zlib", "none"))
+    args = parser.parse_args()
+    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+    os.environ.setdefault("JAX_PLATFORMS", "cpu")
+    import tensorflow as tf
+
+    from configs import libero
+
+    name = ensure_dataset(args.dir, args.episodes, args.steps, args.size, args.depth_encoding)
+    config = libero.get_config("paper")
+    config.data.source, config.data.data_dir, config.data.datasets = "rlds", args.dir, ((name, 1.0),)
+    config.train.global_batch = args.batch
+    print(f"setup: {os.cpu_count()} CPU cores (shared), tf {tf.__version__}, dataset {args.episodes} episodes x "
+          f"{args.steps} steps at {args.size} px (JPEG RGB, float32 depth as {args.depth_encoding}), image {config.model.vlm.image_size} px, "
+          f"point map {config.model.pen.map_size} px, batch {args.batch}, shuffle buffer "
+          f"{config.data.shuffle_buffer}, {args.batches} timed batches after 5 warm-up")
+    for mode in args.modes.split(","):
+        config.data.points_in_pipeline = mode == "pipeline"
+        rate, cpu_ms = measure(config, args.batches, on_device=mode == "device")
+        where = "tf.data" if mode == "pipeline" else "jax on CPU after the pipeline"
+        print(f"points in {where:32s}: {rate:7.1f} frames/s, {cpu_ms:.2f} CPU-ms per frame (all threads)")
+
+
+if __name__ == "__main__":
+    main()
