@@ -121,7 +121,7 @@ def test_same_seed_gives_identical_batches_and_another_seed_differs(data_dir):
     assert any((x["frame_id"] != z["frame_id"]).any() for x, z in zip(a, c))
 
 
-def test_shuffle_mixes_episodes_and_leaves_file_order(data_dir):
+def test_shuffle_mixes_episodes_and_departs_from_file_order(data_dir):
     config = _config(data_dir, batch=8)
     batches = _first(config, 3, n=4)
     frames = [_source_of(img) for b in batches for img in b["image"]]

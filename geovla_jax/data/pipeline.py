@@ -81,7 +81,11 @@ def compute_statistics(source, config) -> dict:
            "gripper": normalization.gripper_values(actions[:, -1], config.data.gripper_close_is_max),
            "num_frames": int(len(actions)), "num_episodes": episodes, "key": _stats_key(config)}
     if states:
-        out["state"] = normalization.summarize(np.concatenate(states))
+        states = np.concatenate(states)
+        if not np.isfinite(states).all():
+            bad = np.argwhere(~np.isfinite(states))[0]
+            raise ValueError(f"dataset {source.name!r}: non-finite model state at step {bad[0]}, dim {bad[1]}")
+        out["state"] = normalization.summarize(states)
     return out
 
 
