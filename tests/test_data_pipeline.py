@@ -219,6 +219,8 @@ def test_synthetic_source_and_global_arrays_keep_the_contract(tiny_config):
     it = pipeline.make_train_iterator(tiny_config, seed=0, process_index=0, process_count=1)
     batch = next(it)
     check_batch(batch, tiny_config)
+    stats = pipeline.load_or_compute_statistics(tiny_config)      # synthetic actions are already normalised
+    np.testing.assert_allclose(normalization.unnormalize_actions(batch["actions"], stats), batch["actions"])
     mesh = Mesh(np.array(jax.devices()[:1]).reshape(1, 1), ("data", "fsdp"))
     arrays = pipeline.to_global_array(batch, mesh)
     for key, value in batch.items():

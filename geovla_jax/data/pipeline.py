@@ -98,7 +98,14 @@ def _write_json(path, value):
 
 
 def load_or_compute_statistics(config, sources=None) -> dict:
-    """{dataset_name: statistics} (JSON-serialisable), cached as JSON beside each dataset."""
+    """{dataset_name: statistics} (JSON-serialisable), cached as JSON beside each dataset.
+
+    For `data.source = 'synthetic'`: statistics under which synthetic actions are already normalised.
+    """
+    if config.data.source == "synthetic":
+        from geovla_jax.data import synthetic
+
+        return synthetic.synthetic_statistics(config)
     from geovla_jax.data import rlds
 
     names, _ = _datasets(config)
