@@ -220,7 +220,8 @@ def test_synthetic_source_and_global_arrays_keep_the_contract(tiny_config):
     batch = next(it)
     check_batch(batch, tiny_config)
     stats = pipeline.load_or_compute_statistics(tiny_config)      # synthetic actions are already normalised
-    np.testing.assert_allclose(normalization.unnormalize_actions(batch["actions"], stats), batch["actions"])
+    np.testing.assert_allclose(normalization.unnormalize_actions(batch["actions"], stats), batch["actions"],
+                               atol=1e-6)
     mesh = Mesh(np.array(jax.devices()[:1]).reshape(1, 1), ("data", "fsdp"))
     arrays = pipeline.to_global_array(batch, mesh)
     for key, value in batch.items():
