@@ -171,7 +171,8 @@ def get_config(arg: str = "paper") -> ml_collections.ConfigDict:
     data.gripper_close_is_max = True  # raw gripper: larger value = close (LIBERO/generated: +1 close, -1 open)
     data.stats_dir = ""               # where statistics JSON is cached; "" = beside the dataset
     data.points_in_pipeline = True    # point maps in tf.data (else pipeline.points_on_device on the batch)
-    data.prompt_template = "In: What action should the robot take to {instruction}?\nOut:"  # OpenVLA prompt
+    data.prompt_template = ("{instruction}" if tiny else   # tiny: 32 byte tokens cannot hold OpenVLA's prompt
+                            "In: What action should the robot take to {instruction}?\nOut:")  # OpenVLA prompt
     data.num_parallel_calls = -1      # tf.data map parallelism (-1 = AUTOTUNE)
     data.prefetch = 2                 # batches prefetched by tf.data
 
