@@ -54,20 +54,10 @@ def write_checkpoint(path, cfg_json, shards=2, tamper=None, dtype=np.float32, se
     for i in range(shards):
         fname = f"model-{i + 1:05d}-of-{shards:05d}.safetensors"
         part = {k: tensors[k] for k in names[i::shards]}
-        _save(part, path / fname)
+        save_file(part, str(path / fname))   # bf16 via ml_dtypes is written as BF16
         weight_map.update({k: fname for k in part})
     (path / openvla.INDEX_FILE).write_text(json.dumps({"weight_map": weight_map}))
     return tensors
-
-
-def _save(part, fname):
-    if any(v.dtype == ml_dtypes.bfloat16 for v in part.values()):
-        import torch
-        from safetensors.torch import save_file as save_torch
-        save_torch({k: torch.from_numpy(v.view(np.uint16).astype(np.int32)).to(torch.int16).view(torch.bfloat16)
-                    for k, v in part.items()}, str(fname))
-    else:
-        save_file(part, str(fname))
 
 
 def _leaf(params, slot):
