@@ -51,6 +51,7 @@ def _vlm_paper():
 def _vlm_tiny():
     c = _vlm_paper()
     c.kind = "standin"   # until the Prismatic VLM lands, tiny runs the stand-in with the same contract
+    c.checkpoint = "none"
     c.image_size = 32
     c.dino = _vit(32, 3, 2, 64, 8, 32, 4, True, "tiny-dinov2")
     c.siglip = _vit(48, 3, 2, 96, 8, 32, 0, False, "tiny-siglip")
@@ -59,7 +60,7 @@ def _vlm_tiny():
         norm_eps=1e-5, rope_theta=10000.0, pad_id=259,   # byte tokenizer: pad after 3+255
     ))
     c.projector_hidden = 128
-    c.max_text_len = 32
+    c.max_text_len = 64
     return c
 
 

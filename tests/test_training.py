@@ -1,0 +1,137 @@
+"""Training: FSDP equals single-device, multi-process equals single-process, resume equals uninterrupted."""
+
+import json
+import os
+import socket
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+WORKER = os.path.join(ROOT, "tests", "workers", "sharded_steps.py")
+
+
+def _env(devices):
+    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}",
+               PYTHONPATH=ROOT)
+    return env
+
+
+def _run(out, runs, devices, **extra):
+    cmd = [sys.executable, WORKER, f"--out={out}", f"--runs={runs}"] + [f"--{k}={v}" for k, v in extra.items()]
+    return subprocess.Popen(cmd, env=_env(devices), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def _wait(*procs):
+    for p in procs:
+        out, _ = p.communicate(timeout=900)
+        assert p.returncode == 0, out[-4000:]
+
+
+def _load(path):
+    data = np.load(path + ".npz")
+    with open(path + ".json") as f:
+        meta = json.load(f)
+    return data, meta
+
+
+def _assert_same(a, b, atol=1e-5):
+    np.testing.assert_allclose(a["losses"], b["losses"], atol=atol, rtol=0)
+    keys = [k for k in a.files if k.startswith("p:")]
+    assert keys == [k for k in b.files if k.startswith("p:")]
+    worst = max(float(np.abs(a[k] - b[k]).max()) for k in keys)
+    assert worst <= atol, f"params differ by {worst}"
+
+
+@pytest.fixture(scope="module")
+def one_process_runs(tmp_path_factory):
+    """In one 8-device process: 8 devices (2 data x 4 fsdp), 1 device, 4 devices (1 x 4)."""
+    out = tmp_path_factory.mktemp("one_process")
+    _wait(_run(out, "8:2,4 1:1,1 4:1,4", 8))
+    return out
+
+
+def test_fsdp_on_8_devices_matches_one_device(one_process_runs):
+    sharded, meta = _load(str(one_process_runs / "run0"))
+    single, _ = _load(str(one_process_runs / "run1"))
+    assert meta["devices"] == 8
+    _assert_same(sharded, single)
+    assert sharded["losses"][1] != sharded["losses"][0]  # the params really changed between steps
+
+
+def test_parameters_of_at_least_4_mib_are_sharded_and_small_ones_replicated(one_process_runs):
+    _, meta = _load(str(one_process_runs / "run0"))
+    big = {k: s for k, s in meta["specs"].items() if meta["nbytes"][k] >= 4 * 2**20}
+    assert big, "the test config must have at least one parameter of 4 MiB"
+    assert all("fsdp" in s for s in big.values()), big
+    small = [s for k, s in meta["specs"].items() if meta["nbytes"][k] < 4 * 2**20]
+    assert small and not any("fsdp" in s for s in small)
+
+
+def test_two_processes_of_two_devices_match_one_process_of_four(one_process_runs, tmp_path):
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    procs = [_run(tmp_path, "0:1,4", 2, process_id=i, num_processes=2, port=port) for i in range(2)]
+    _wait(*procs)
+    multi, meta = _load(str(tmp_path / "run0"))
+    single, _ = _load(str(one_process_runs / "run2"))
+    assert meta["devices"] == 4
+    _assert_same(multi, single)
+
+
+@pytest.fixture(scope="module")
+def compile_cache(tmp_path_factory):
+    """Persistent XLA cache: the repeated train() calls below compile the same step once."""
+    old = jax.config.jax_compilation_cache_dir
+    jax.config.update("jax_compilation_cache_dir", str(tmp_path_factory.mktemp("xla_cache")))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    yield
+    jax.config.update("jax_compilation_cache_dir", old)
+
+
+def _tiny(steps):
+    from configs import libero
+    config = libero.get_config("tiny")
+    config.train.steps = steps
+    config.train.ckpt_every = 2
+    config.train.log_every = 1
+    return config
+
+
+def _params(state):
+    return {"/".join(str(getattr(k, "key", k)) for k in p): np.asarray(v)
+            for p, v in jax.tree_util.tree_flatten_with_path(jax.device_get(state.params))[0]}
+
+
+def test_stopping_and_resuming_gives_identical_params(tmp_path, compile_cache):
+    import train
+    straight, _ = train.train(_tiny(5), str(tmp_path / "a"), progress=False)
+    first, m1 = train.train(_tiny(3), str(tmp_path / "b"), progress=False)
+    assert m1["step"] == 3
+    resumed, m2 = train.train(_tiny(5), str(tmp_path / "b"), progress=False)
+    assert m2["step"] == 5
+    a, b = _params(straight), _params(resumed)
+    assert a.keys() == b.keys()
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    # and the run really trained between the stop and the end
+    assert any(float(np.abs(_params(first)[k] - b[k]).max()) > 0 for k in a)
+    assert "5" in os.listdir(tmp_path / "b" / "checkpoints")
+
+
+def test_paper_config_fails_fast_naming_the_fields_to_set(tmp_path):
+    import train
+    from configs import libero
+    config = libero.get_config("paper")
+    with pytest.raises(train.ConfigError, match="config.model.vlm.checkpoint"):
+        train.check_config(config)
+    config.model.vlm.checkpoint = "none"
+    with pytest.raises(train.ConfigError, match="config.data.data_dir"):
+        train.check_config(config)
+    config.data.data_dir = str(tmp_path / "missing")
+    with pytest.raises(train.ConfigError, match="does not exist"):
+        train.check_config(config)

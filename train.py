@@ -1,0 +1,170 @@
+"""Train GeoVLA.
+
+  python train.py --config=configs/libero.py:tiny --workdir=/tmp/geovla_tiny
+  python train.py --config=configs/libero.py --workdir=DIR \
+      --config.model.vlm.checkpoint=/path/to/openvla-7b --config.data.data_dir=/path/to/tfds
+
+Resumes from the latest checkpoint in --workdir. SIGTERM/SIGINT: save at the next step boundary
+and exit 0. Multi-host: launch one process per host (JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES,
+JAX_PROCESS_ID, or SLURM), each reads its own share of the data.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import sys
+import time
+
+from absl import app, flags
+from ml_collections import config_flags
+
+_CONFIG = config_flags.DEFINE_config_file("config", "configs/libero.py:tiny", "Training configuration.")
+_WORKDIR = flags.DEFINE_string("workdir", None, "Directory for checkpoints and TensorBoard logs.")
+
+
+class ConfigError(ValueError):
+    """The configuration cannot run as given; the message names the field to set."""
+
+
+class NonFiniteError(RuntimeError):
+    """Too many consecutive steps produced non-finite loss or gradients."""
+
+
+def check_config(config) -> None:
+    """Fail before any compilation where a required input is missing."""
+    vlm, data = config.model.vlm, config.data
+    if vlm.kind == "prismatic" and not vlm.checkpoint:
+        raise ConfigError("config.model.vlm.checkpoint is empty: set it to an HF-format OpenVLA checkpoint "
+                          "directory (--config.model.vlm.checkpoint=/path/to/openvla-7b), or to 'none' for "
+                          "random initialisation")
+    if vlm.checkpoint not in ("", "none") and not os.path.isdir(vlm.checkpoint):
+        raise ConfigError(f"config.model.vlm.checkpoint={vlm.checkpoint!r} is not a directory")
+    if data.source == "rlds":
+        if not data.data_dir:
+            raise ConfigError("config.data.data_dir is empty: set it to the TFDS data dir holding "
+                              f"{[n for n, _ in data.datasets]} (--config.data.data_dir=/path/to/tfds)")
+        if not os.path.isdir(data.data_dir):
+            raise ConfigError(f"config.data.data_dir={data.data_dir!r} does not exist")
+
+
+def make_data(config, seed: int):
+    """(iterator of this process's numpy batches, statistics dict)."""
+    from geovla_jax.data import pipeline
+    return pipeline.make_train_iterator(config, seed=seed), pipeline.load_or_compute_statistics(config)
+
+
+class StopSignal:
+    """Turns SIGTERM/SIGINT into a flag checked at step boundaries (a save, then a clean exit)."""
+
+    def __init__(self):
+        self.received = None
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, self._handle)
+
+    def _handle(self, signum, _frame):
+        self.received = signal.Signals(signum).name
+
+
+def _writer(workdir):
+    import jax
+    if jax.process_index() != 0:
+        return None
+    try:
+        from tensorboardX import SummaryWriter
+    except ImportError:
+        logging.warning("tensorboardX not installed: no TensorBoard scalars")
+        return None
+    return SummaryWriter(os.path.join(workdir, "tensorboard"))
+
+
+def train(config, workdir: str, stop: StopSignal | None = None, progress: bool = True):
+    """Train to config.train.steps (or until a stop signal); returns the final host-side metrics."""
+    import jax
+    import numpy as np
+    from tqdm import tqdm
+
+    from geovla_jax import checkpoints, parallel
+    from geovla_jax.training import Trainer
+
+    check_config(config)
+    parallel.initialize_distributed()
+    mesh = parallel.make_mesh(config.train.mesh)
+    data, stats = make_data(config, config.seed)
+    first = next(data)
+    trainer = Trainer(config, mesh, first)
+    ckpt = checkpoints.Checkpointer(workdir, config)
+    start = ckpt.latest_step()
+    if start is None:
+        state, start = trainer.init_state(config.seed), 0
+        pending = [first]
+    else:
+        state, _ = ckpt.restore(trainer.abstract_state)
+        logging.warning("resumed from step %d", start)
+        pending = []
+        # Same data order as an uninterrupted run: skip the batches already consumed.
+        for _ in range(start - 1):
+            next(data)
+    writer = _writer(workdir)
+    bar = tqdm(total=config.train.steps, initial=start, disable=not progress or jax.process_index() != 0,
+               dynamic_ncols=True, desc="train")
+    metrics, last = {}, {}
+    t0, s0 = time.time(), start
+    step = start
+    try:
+        while step < config.train.steps:
+            local = pending.pop() if pending else next(data)
+            state, metrics = trainer.step(state, trainer.global_batch(local))
+            step += 1
+            bar.update(1)
+            if step % config.train.log_every == 0 or step == config.train.steps:
+                last = {k: float(v) for k, v in jax.device_get(metrics).items()}
+                dt = time.time() - t0
+                last["steps_per_s"] = (step - s0) / max(dt, 1e-9)
+                last["samples_per_s"] = last["steps_per_s"] * config.train.global_batch
+                last["nonfinite_total"] = int(state.nonfinite_total)
+                t0, s0 = time.time(), step
+                bar.set_postfix(loss=f"{last['loss']:.4f}", rate=f"{last['steps_per_s']:.2f}/s")
+                if writer is not None:
+                    for k, v in last.items():
+                        writer.add_scalar(f"train/{k}", v, step)
+            if int(state.nonfinite_steps) >= config.train.max_nonfinite:
+                ckpt.save(step, state, stats, force=True)
+                raise NonFiniteError(
+                    f"{int(state.nonfinite_steps)} consecutive steps had non-finite loss or gradients "
+                    f"(up to step {step}; params were left unchanged on each). Checkpoint saved at step {step}. "
+                    "Check the data for NaN/inf, or lower config.train.lr.")
+            if step % config.train.ckpt_every == 0:
+                ckpt.save(step, state, stats)
+            if stop is not None and stop.received:
+                logging.warning("%s received: saving step %d and exiting", stop.received, step)
+                break
+        ckpt.save(step, state, stats, force=True)
+    finally:
+        ckpt.close()
+        bar.close()
+        if writer is not None:
+            writer.close()
+    last["step"] = step
+    return state, last
+
+
+def main(argv):
+    del argv
+    from absl import logging as absl_logging
+    absl_logging.set_verbosity(absl_logging.WARNING)  # orbax logs every save step at INFO
+    if _WORKDIR.value is None:
+        raise app.UsageError("--workdir is required")
+    config = _CONFIG.value
+    try:
+        _, last = train(config, _WORKDIR.value, StopSignal())
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print("final:", {k: round(v, 5) if isinstance(v, float) else v for k, v in last.items()})
+    return 0
+
+
+if __name__ == "__main__":
+    app.run(main)
