@@ -1,0 +1,322 @@
+"""GeoVLA as a policy: raw RGB-D observations in, un-normalised [B, 16, 7] action chunks out.
+
+Everything between the host's arrays and the actions is one `jax.jit` function per batch shape:
+image resize -> depth to end-effector-frame point map (`data.point_maps.points_on_device`) -> VLM + PEN
+-> DDIM (10 steps) with classifier-free guidance (1.5) -> un-normalisation with the dataset statistics.
+Only the prompt is tokenized on the host (strings cannot enter a jit).
+
+Observation dict of `act` (batched numpy arrays, B rows):
+  image              uint8   [B, H, W, 3]  RGB, any H, W: resized to the VLM's size inside the jit
+                                           (bilinear with antialiasing, as the training pipeline's
+                                           tf.image.resize)
+  depth              float   [B, Hd, Wd]   metres along the optical axis, any resolution (the point map
+                                           picks nearest pixels); NaN / inf / <= 0 / beyond the far clip
+                                           are masked, never propagated
+  camera_intrinsics  float   [B, 3, 3]     K of the depth image
+  camera_extrinsics  float   [B, 4, 4]     camera -> robot base
+  state              float   [B, >=6]      ee xyz, ee rotation (config.data.features.ee_rot_format:
+                                           roll/pitch/yaw or axis-angle), fingers...   -- or instead:
+  ee_pos [B, 3] and ee_rot [B, 3] (same format) or [B, 3, 3] (rotation matrix, base <- ee)
+  instruction        list[str] of B strings (or one str for every row)
+  model_state        float   [B, S]        only when config.model.state_dim > 0 (raw, normalised here)
+
+Execution strategies turn chunks into one action per control step: `OpenLoop` (execute the first k
+actions of each chunk) and `AdaptiveEnsemble` (CogACT: average the predictions made for the current
+step by the last K chunks, weighted by exp(alpha * cosine similarity) to the newest one).
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+from typing import Callable, Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from geovla_jax.data import normalization, point_maps
+from geovla_jax.models.geovla import GeoVLA, sample_actions
+
+log = logging.getLogger(__name__)
+
+
+class ObservationError(ValueError):
+    """An observation does not match `act`'s contract; the message names the key at fault."""
+
+
+def rotation_matrix(angles, fmt: str):
+    """[..., 3] euler (roll, pitch, yaw; R = Rz Ry Rx) or axis-angle -> [..., 3, 3] (base <- ee), jnp."""
+    angles = jnp.asarray(angles, jnp.float32)
+    if fmt == "euler_xyz":
+        c, s = jnp.cos(angles), jnp.sin(angles)
+        cr, cp, cy = c[..., 0], c[..., 1], c[..., 2]
+        sr, sp, sy = s[..., 0], s[..., 1], s[..., 2]
+        rows = [[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+                [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+                [-sp, cp * sr, cp * cr]]
+        return jnp.stack([jnp.stack(r, -1) for r in rows], -2)
+    if fmt == "axis_angle":
+        theta = jnp.linalg.norm(angles, axis=-1, keepdims=True)
+        x, y, z = jnp.moveaxis(angles / jnp.maximum(theta, 1e-12), -1, 0)
+        zero = jnp.zeros_like(x)
+        k = jnp.stack([jnp.stack([zero, -z, y], -1), jnp.stack([z, zero, -x], -1),
+                       jnp.stack([-y, x, zero], -1)], -2)
+        th = theta[..., None]
+        return jnp.eye(3) + jnp.sin(th) * k + (1 - jnp.cos(th)) * (k @ k)
+    raise ValueError(f"ee_rot_format must be 'euler_xyz' or 'axis_angle', got {fmt!r}")
+
+
+def _shape(obs, key):
+    return tuple(np.shape(obs[key]))
+
+
+def validate_observation(obs: Mapping, config) -> int:
+    """Check `obs` against the contract above; returns B. Raises ObservationError naming the key."""
+    if not isinstance(obs, Mapping):
+        raise ObservationError(f"observation must be a dict of arrays, got {type(obs).__name__}")
+    required = ["image", "depth", "camera_intrinsics", "camera_extrinsics", "instruction"]
+    missing = [k for k in required if k not in obs]
+    if "state" not in obs and not ("ee_pos" in obs and "ee_rot" in obs):
+        missing.append("state (or ee_pos and ee_rot)")
+    if config.model.state_dim and "model_state" not in obs:
+        missing.append("model_state")
+    if missing:
+        raise ObservationError(f"observation is missing {missing}; it has {sorted(obs)}")
+    image = _shape(obs, "image")
+    if len(image) != 4 or image[-1] != 3:
+        raise ObservationError(f"observation['image'] must be [B, H, W, 3] uint8, got shape {image}")
+    if np.asarray(obs["image"]).dtype != np.uint8:
+        raise ObservationError(f"observation['image'] must be uint8, got {np.asarray(obs['image']).dtype}")
+    b = image[0]
+    expect = {"camera_intrinsics": (b, 3, 3), "camera_extrinsics": (b, 4, 4)}
+    if "state" in obs:
+        if len(_shape(obs, "state")) != 2 or _shape(obs, "state")[0] != b or _shape(obs, "state")[1] < 6:
+            raise ObservationError(f"observation['state'] must be [B={b}, >=6] (ee xyz, ee rotation, ...), "
+                                   f"got {_shape(obs, 'state')}")
+    else:
+        expect["ee_pos"] = (b, 3)
+        if _shape(obs, "ee_rot") not in ((b, 3), (b, 3, 3)):
+            raise ObservationError(f"observation['ee_rot'] must be [B={b}, 3] or [B={b}, 3, 3], "
+                                   f"got {_shape(obs, 'ee_rot')}")
+    if config.model.state_dim:
+        expect["model_state"] = (b, config.model.state_dim)
+    for key, shape in expect.items():
+        if _shape(obs, key) != shape:
+            raise ObservationError(f"observation[{key!r}] must have shape {shape}, got {_shape(obs, key)}")
+    depth = _shape(obs, "depth")
+    if len(depth) != 3 or depth[0] != b:
+        raise ObservationError(f"observation['depth'] must be [B={b}, H, W] metres, got shape {depth}")
+    for key in ("camera_intrinsics", "camera_extrinsics", "state", "ee_pos", "ee_rot", "model_state"):
+        if key in obs and not np.isfinite(np.asarray(obs[key], np.float64)).all():
+            raise ObservationError(f"observation[{key!r}] has non-finite values")
+    instruction = obs["instruction"]
+    if not isinstance(instruction, str):
+        instruction = list(np.asarray(instruction).reshape(-1))
+        if len(instruction) != b:
+            raise ObservationError(f"observation['instruction'] has {len(instruction)} strings for B={b} rows")
+    return b
+
+
+def _instructions(obs, b) -> list[str]:
+    value = obs["instruction"]
+    if isinstance(value, str):
+        return [value] * b
+    return [v.decode() if isinstance(v, bytes) else str(v) for v in np.asarray(value).reshape(-1)]
+
+
+def _device_inputs(obs, config) -> dict:
+    """The numeric part of an observation as float32/uint8 numpy arrays, in policy key names."""
+    out = {"image": np.asarray(obs["image"], np.uint8),
+           "depth": np.asarray(obs["depth"], np.float32),
+           "intrinsics": np.asarray(obs["camera_intrinsics"], np.float32),
+           "extrinsics": np.asarray(obs["camera_extrinsics"], np.float32)}
+    if "state" in obs:
+        state = np.asarray(obs["state"], np.float32)
+        out["ee_pos"], out["ee_rot"] = state[:, :3], state[:, 3:6]
+    else:
+        out["ee_pos"] = np.asarray(obs["ee_pos"], np.float32)
+        out["ee_rot"] = np.asarray(obs["ee_rot"], np.float32)
+    if config.model.state_dim:
+        out["model_state"] = np.asarray(obs["model_state"], np.float32)
+    return out
+
+
+class GeoVLAPolicy:
+    """A trained GeoVLA with its statistics and tokenizer; `act(obs)` -> raw actions [B, T, 7]."""
+
+    def __init__(self, config, params, stats: dict, tokenizer=None, *, dataset: str | None = None,
+                 num_steps: int | None = None, cfg_scale: float | None = None, seed: int = 0):
+        from geovla_jax.data import pipeline
+
+        self.config = config
+        self.params = params
+        if dataset is not None:
+            if dataset not in stats:
+                raise ValueError(f"GeoVLAPolicy: no statistics for dataset {dataset!r}; have {sorted(stats)}")
+            stats = stats[dataset]
+        self.stats = normalization.dataset_stats(stats)   # one dataset's entry (un-normalisation bounds)
+        self.tokenizer = tokenizer if tokenizer is not None else pipeline.make_tokenizer(config)
+        self.num_steps = config.diffusion.num_inference_steps if num_steps is None else num_steps
+        self.cfg_scale = config.model.cfg_scale if cfg_scale is None else cfg_scale
+        self.model = GeoVLA(config.model)
+        self._key = jax.random.PRNGKey(seed)
+        self._calls = 0
+        self._act = jax.jit(self._act_device)
+
+    # ---- loading ----
+    @classmethod
+    def load(cls, checkpoint_dir: str, step: int | None = None, **kwargs) -> "GeoVLAPolicy":
+        """From a training work dir (or its `checkpoints/` dir): params of `step` (default latest) only."""
+        from geovla_jax import checkpoints
+
+        config, stats, manager, step = checkpoints.load_for_inference(checkpoint_dir, step)
+        try:
+            params = restore_params(manager, step, config)
+        finally:
+            manager.close()
+        log.info("loaded step %d from %s", step, checkpoint_dir)
+        return cls(config, params, stats, **kwargs)
+
+    # ---- acting ----
+    def _act_device(self, params, inputs, key):
+        c = self.config
+        size = c.model.vlm.image_size
+        image = inputs["image"]
+        if image.shape[1:3] != (size, size):
+            resized = jax.image.resize(image.astype(jnp.float32), (image.shape[0], size, size, 3),
+                                       method="bilinear", antialias=True)
+            image = jnp.clip(jnp.round(resized), 0, 255).astype(jnp.uint8)
+        ee_rot = inputs["ee_rot"]
+        if ee_rot.ndim == 2:
+            ee_rot = rotation_matrix(ee_rot, c.data.features.ee_rot_format)
+        raw = {"depth": inputs["depth"], "intrinsics": inputs["intrinsics"], "extrinsics": inputs["extrinsics"],
+               "ee_pos": inputs["ee_pos"], "ee_rot": ee_rot}
+        batch = point_maps.points_on_device(raw, c)
+        batch.update(image=image, input_ids=inputs["input_ids"], attention_mask=inputs["attention_mask"])
+        if "model_state" in inputs:
+            batch["state"] = normalization.normalize_state(inputs["model_state"], self.stats)
+        normalised = sample_actions(self.model, params, batch, key, c, num_steps=self.num_steps,
+                                    cfg_scale=self.cfg_scale)
+        return normalization.unnormalize_actions(normalised, self.stats)
+
+    def prepare(self, obs: Mapping) -> dict:
+        """Validated, tokenized device inputs of an observation (host side of `act`)."""
+        b = validate_observation(obs, self.config)
+        inputs = _device_inputs(obs, self.config)
+        ids, mask = self.tokenizer.encode_batch(_instructions(obs, b), self.config.model.vlm.max_text_len)
+        inputs["input_ids"], inputs["attention_mask"] = np.asarray(ids, np.int32), np.asarray(mask, bool)
+        return inputs
+
+    def act(self, obs: Mapping, seed: int | None = None) -> np.ndarray:
+        """Raw actions [B, T, 7] (float32) for a batch of observations.
+
+        seed: the diffusion noise of this call; None draws the next key of the policy's own stream
+        (a fresh policy with the same `seed` argument reproduces the same sequence of calls).
+        """
+        inputs = self.prepare(obs)
+        if seed is None:
+            key = jax.random.fold_in(self._key, self._calls)
+            self._calls += 1
+        else:
+            key = jax.random.PRNGKey(seed)
+        return np.asarray(self._act(self.params, inputs, key))
+
+
+def abstract_params(config):
+    """Shapes/dtypes of the params pytree ({'params': ...}) without allocating or compiling."""
+    from geovla_jax.batch import expected_shapes
+    from geovla_jax.models.geovla import init_params
+
+    model = GeoVLA(config.model)
+    batch = {k: jax.ShapeDtypeStruct(s, d) for k, (s, d) in expected_shapes(config, 1, False).items()}
+    return jax.eval_shape(lambda r, b: init_params(model, config, r, b), jax.random.PRNGKey(0), batch)
+
+
+def restore_params(manager, step: int, config):
+    """Only the params of a train-state checkpoint (no optimizer moments: a third of the bytes)."""
+    import orbax.checkpoint as ocp
+
+    from geovla_jax.checkpoints import CheckpointError
+
+    device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+    target = {"params": jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device),
+                                     abstract_params(config))}
+    try:
+        out = manager.restore(step, args=ocp.args.Composite(state=ocp.args.PyTreeRestore(
+            item=target, restore_args=ocp.checkpoint_utils.construct_restore_args(target), partial_restore=True)))
+    except (ValueError, KeyError, FileNotFoundError) as e:
+        raise CheckpointError(f"checkpoint step {step} in {manager.directory}: its params do not fit the "
+                              f"model of its own config: {e}") from e
+    return out.state["params"]
+
+
+# ---------------------------------------------------------------- execution strategies
+
+class OpenLoop:
+    """Execute the first `k` actions of each chunk, then query again (all worlds of a batch together)."""
+
+    def __init__(self, k: int = 8):
+        if k < 1:
+            raise ValueError(f"OpenLoop: k must be >= 1, got {k}")
+        self.k = k
+        self.reset()
+
+    def reset(self):
+        self._chunk, self._used = None, 0
+
+    def __call__(self, query: Callable[[], np.ndarray]) -> np.ndarray:
+        """query() -> chunks [B, T, 7] (called only when a new chunk is needed); returns [B, 7]."""
+        if self._chunk is None or self._used >= min(self.k, self._chunk.shape[1]):
+            self._chunk, self._used = np.asarray(query()), 0
+        action = self._chunk[:, self._used]
+        self._used += 1
+        return action
+
+
+def ensemble_weights(candidates: np.ndarray, alpha: float) -> np.ndarray:
+    """CogACT's adaptive weights [B, K] over candidate actions [B, K, A] whose last row is the newest.
+
+    w_i ∝ exp(alpha * cos(a_i, a_newest)); a zero action has cosine 0 to everything.
+    """
+    ref = candidates[:, -1:, :]
+    dot = np.sum(candidates * ref, axis=-1)
+    norms = np.linalg.norm(candidates, axis=-1) * np.linalg.norm(ref, axis=-1)
+    cos = np.where(norms > 0, dot / np.maximum(norms, 1e-12), 0.0)
+    w = np.exp(alpha * cos)
+    return w / w.sum(axis=1, keepdims=True)
+
+
+class AdaptiveEnsemble:
+    """Query every step; the executed action averages the predictions for *this* step made by the last
+    `horizon` chunks (chunk from i steps ago contributes its element i), with `ensemble_weights`."""
+
+    def __init__(self, horizon: int = 16, alpha: float = 0.1):
+        if horizon < 1:
+            raise ValueError(f"AdaptiveEnsemble: horizon must be >= 1, got {horizon}")
+        self.horizon, self.alpha = horizon, alpha
+        self.reset()
+
+    def reset(self):
+        self._history = collections.deque(maxlen=self.horizon)
+
+    def __call__(self, query: Callable[[], np.ndarray]) -> np.ndarray:
+        chunk = np.asarray(query())
+        if chunk.shape[1] < self.horizon:
+            raise ValueError(f"AdaptiveEnsemble: horizon {self.horizon} exceeds the chunk length {chunk.shape[1]}")
+        self._history.append(chunk)
+        n = len(self._history)
+        # Oldest first: the chunk predicted n-1 steps ago holds this step at index n-1, the newest at 0.
+        candidates = np.stack([c[:, n - 1 - i] for i, c in enumerate(self._history)], axis=1)   # [B, n, A]
+        w = ensemble_weights(candidates, self.alpha)
+        return np.sum(w[..., None] * candidates, axis=1).astype(np.float32)
+
+
+def make_strategy(name: str, *, open_loop_steps: int = 8, horizon: int = 16, alpha: float = 0.1):
+    """'open_loop' | 'ensemble' -> a fresh strategy object."""
+    if name == "open_loop":
+        return OpenLoop(open_loop_steps)
+    if name == "ensemble":
+        return AdaptiveEnsemble(horizon, alpha)
+    raise ValueError(f"strategy must be 'open_loop' or 'ensemble', got {name!r}")
+

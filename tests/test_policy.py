@@ -1,0 +1,205 @@
+"""GeoVLAPolicy: checkpoint round-trip, action contract, determinism, masking, resizing, strategies."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+# Non-trivial statistics so un-normalisation is visible: per-dimension bounds, gripper open 0 / close 1.
+STATS = {"demo": {"action": {"q01": [-0.1, -0.2, -0.3, -0.4, -0.5, -0.6, 0.0],
+                             "q99": [0.2, 0.4, 0.6, 0.8, 1.0, 1.2, 1.0]},
+                  "gripper": {"open": 0.0, "close": 1.0}}}
+
+
+def _observation(b=3, size=32, seed=0):
+    """A tabletop-like RGB-D frame: a plane 0.8 m in front of a camera, the ee 0.3 m before it."""
+    rng = np.random.default_rng(seed)
+    k = np.array([[30.0, 0, (size - 1) / 2], [0, 30.0, (size - 1) / 2], [0, 0, 1]], np.float32)
+    return {
+        "image": rng.integers(0, 256, (b, size, size, 3), dtype=np.uint8),
+        "depth": np.full((b, size, size), 0.8, np.float32) + rng.uniform(0, 0.05, (b, size, size)).astype(np.float32),
+        "camera_intrinsics": np.broadcast_to(k, (b, 3, 3)).copy(),
+        "camera_extrinsics": np.broadcast_to(np.eye(4, dtype=np.float32), (b, 4, 4)).copy(),
+        "state": np.concatenate([np.tile([0.0, 0.0, 0.5], (b, 1)), rng.uniform(-0.2, 0.2, (b, 3)),
+                                 np.full((b, 2), 0.04)], 1).astype(np.float32),
+        "instruction": [f"open the drawer {i}" for i in range(b)],
+    }
+
+
+@pytest.fixture(scope="module")
+def saved(tmp_path_factory, tiny_config, tiny_batch):
+    """(checkpoint dir, saved TrainState) of the tiny model, with a non-zero output head."""
+    from geovla_jax import checkpoints
+    from geovla_jax.models.geovla import GeoVLA
+    from geovla_jax.training import create_train_state
+
+    model = GeoVLA(tiny_config.model)
+    state = jax.jit(lambda r: create_train_state(tiny_config, model, tiny_batch, r))(jax.random.PRNGKey(0))
+    head = state.params["params"]["action_expert"]["head"]
+    head["kernel"] = 0.05 * jax.random.normal(jax.random.PRNGKey(1), head["kernel"].shape)
+    workdir = str(tmp_path_factory.mktemp("policy_ckpt"))
+    ckpt = checkpoints.Checkpointer(workdir, tiny_config)
+    ckpt.save(3, state, STATS, force=True)
+    ckpt.close()
+    return workdir, state
+
+
+@pytest.fixture(scope="module")
+def policy(saved):
+    from geovla_jax.policy import GeoVLAPolicy
+    return GeoVLAPolicy.load(saved[0])
+
+
+def test_load_restores_exactly_the_saved_params_and_statistics(saved, policy):
+    _, state = saved
+    same = jax.tree.map(lambda a, b: np.array_equal(np.asarray(a), np.asarray(b)), policy.params, state.params)
+    assert jax.tree.structure(policy.params) == jax.tree.structure(state.params)
+    assert all(jax.tree.leaves(same))
+    assert policy.stats["action"]["q99"] == STATS["demo"]["action"]["q99"]
+    assert policy.config.model.chunk == 16 and policy.num_steps == 10 and policy.cfg_scale == 1.5
+
+
+def test_actions_are_chunks_within_the_dataset_bounds_with_binary_gripper(policy):
+    actions = policy.act(_observation(), seed=0)
+    assert actions.shape == (3, 16, 7) and actions.dtype == np.float32
+    lo, hi = np.array(STATS["demo"]["action"]["q01"]), np.array(STATS["demo"]["action"]["q99"])
+    assert np.all(actions[..., :6] >= lo[:6] - 1e-6) and np.all(actions[..., :6] <= hi[:6] + 1e-6)
+    assert set(np.unique(actions[..., 6])) <= {0.0, 1.0}
+    assert np.unique(actions[..., :6]).size > 10     # not collapsed onto the bounds
+
+
+def test_same_seed_same_actions_other_seed_other_actions(policy):
+    obs = _observation()
+    a, b, c = policy.act(obs, seed=5), policy.act(obs, seed=5), policy.act(obs, seed=6)
+    np.testing.assert_array_equal(a, b)
+    assert not np.allclose(a, c)
+
+
+def test_a_row_does_not_depend_on_the_other_rows_of_its_batch(policy):
+    obs = _observation(b=3)
+    full = policy.act(obs, seed=2)
+    other = dict(obs, image=obs["image"].copy(), depth=obs["depth"].copy())
+    other["image"][[0, 2]] = 255 - other["image"][[0, 2]]
+    other["depth"][[0, 2]] += 0.2
+    changed = policy.act(other, seed=2)          # same seed and batch size: the same noise per row
+    np.testing.assert_allclose(changed[1], full[1], atol=1e-5)
+    assert not np.allclose(changed[0], full[0])
+
+
+def test_bad_depth_is_masked_like_missing_depth_and_never_nan(policy):
+    obs = _observation()
+    holes = np.zeros(obs["depth"].shape, bool)
+    holes[:, ::3, ::2] = True
+    nan_obs = dict(obs, depth=np.where(holes, np.nan, obs["depth"]).astype(np.float32))
+    inf_obs = dict(obs, depth=np.where(holes, np.inf, obs["depth"]).astype(np.float32))
+    zero_obs = dict(obs, depth=np.where(holes, 0.0, obs["depth"]).astype(np.float32))
+    ref = policy.act(zero_obs, seed=1)
+    for bad in (nan_obs, inf_obs):
+        got = policy.act(bad, seed=1)
+        assert np.isfinite(got).all()
+        np.testing.assert_allclose(got, ref, atol=1e-6)
+    all_nan = dict(obs, depth=np.full_like(obs["depth"], np.nan))
+    assert np.isfinite(policy.act(all_nan, seed=1)).all()
+
+
+def test_images_at_another_resolution_are_resized_to_the_model_size(policy):
+    obs = _observation(size=32)
+    colour = np.array([40, 160, 220], np.uint8)
+    small = dict(obs, image=np.broadcast_to(colour, (3, 32, 32, 3)).copy())
+    large = dict(obs, image=np.broadcast_to(colour, (3, 80, 48, 3)).copy())   # resizing keeps a flat colour
+    np.testing.assert_allclose(policy.act(large, seed=4), policy.act(small, seed=4), atol=1e-5)
+    assert not np.allclose(policy.act(dict(small, image=255 - small["image"]), seed=4), policy.act(small, seed=4))
+
+
+def test_state_vector_and_separate_ee_fields_give_the_same_actions(policy):
+    from geovla_jax.policy import rotation_matrix
+
+    obs = _observation()
+    split = {k: v for k, v in obs.items() if k != "state"}
+    split["ee_pos"] = obs["state"][:, :3]
+    split["ee_rot"] = obs["state"][:, 3:6]
+    as_matrix = dict(split, ee_rot=np.asarray(rotation_matrix(obs["state"][:, 3:6], "euler_xyz")))
+    ref = policy.act(obs, seed=3)
+    np.testing.assert_allclose(policy.act(split, seed=3), ref, atol=1e-6)
+    np.testing.assert_allclose(policy.act(as_matrix, seed=3), ref, atol=1e-6)
+
+
+@pytest.mark.parametrize("fmt", ["euler_xyz", "axis_angle"])
+def test_rotation_matrix_matches_the_pipeline_rotation(fmt):
+    from geovla_jax.data.point_maps import rotation_tf
+    from geovla_jax.policy import rotation_matrix
+
+    angles = np.random.default_rng(0).uniform(-2, 2, (5, 3)).astype(np.float32)
+    got = np.asarray(rotation_matrix(angles, fmt))
+    want = np.stack([rotation_tf(a, fmt).numpy() for a in angles])
+    np.testing.assert_allclose(got, want, atol=1e-5)
+    np.testing.assert_allclose(got @ np.swapaxes(got, 1, 2), np.broadcast_to(np.eye(3), got.shape), atol=1e-5)
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda o: o.pop("depth"), "missing ['depth']"),
+    (lambda o: o.pop("state"), "state (or ee_pos and ee_rot)"),
+    (lambda o: o.update(image=o["image"].astype(np.float32)), "'image'] must be uint8"),
+    (lambda o: o.update(image=o["image"][..., :2]), "'image'] must be [B, H, W, 3]"),
+    (lambda o: o.update(camera_intrinsics=o["camera_intrinsics"][:, :2]), "'camera_intrinsics'] must have shape"),
+    (lambda o: o.update(depth=o["depth"][:2]), "'depth'] must be [B=3"),
+    (lambda o: o.update(state=o["state"][:, :4]), "'state'] must be [B=3, >=6]"),
+    (lambda o: o.update(instruction=["a", "b"]), "2 strings for B=3"),
+    (lambda o: o["camera_extrinsics"].__setitem__((0, 0, 3), np.nan), "'camera_extrinsics'] has non-finite"),
+])
+def test_bad_observations_fail_naming_the_key(policy, edit, message):
+    from geovla_jax.policy import ObservationError
+
+    obs = _observation()
+    edit(obs)
+    with pytest.raises(ObservationError) as err:
+        policy.prepare(obs)
+    assert message in str(err.value)
+
+
+# ---------------------------------------------------------------- execution strategies
+
+def test_open_loop_executes_k_actions_of_each_chunk_then_requeries():
+    from geovla_jax.policy import OpenLoop
+
+    chunks = [np.arange(16, dtype=np.float32)[None, :, None] * np.ones((2, 1, 7)) + 100 * i for i in range(4)]
+    calls = []
+
+    def query():
+        calls.append(1)
+        return chunks[len(calls) - 1]
+
+    strategy = OpenLoop(k=5)
+    executed = np.stack([strategy(query) for _ in range(12)])      # [12, 2, 7]
+    assert len(calls) == 3
+    np.testing.assert_array_equal(executed[:, 0, 0], [0, 1, 2, 3, 4, 100, 101, 102, 103, 104, 200, 201])
+
+
+def test_ensemble_weights_worked_example():
+    from geovla_jax.policy import ensemble_weights
+
+    # Candidates: older (0, 1), older (-1, 0), newest (2, 0) -> cosines to the newest 0, -1, 1.
+    cand = np.array([[[0.0, 1.0], [-1.0, 0.0], [2.0, 0.0]]])
+    w = ensemble_weights(cand, alpha=0.1)
+    e = np.exp([0.0, -0.1, 0.1])
+    np.testing.assert_allclose(w[0], e / e.sum(), rtol=1e-12)
+    np.testing.assert_allclose(w.sum(1), 1.0)
+    np.testing.assert_allclose(ensemble_weights(cand, alpha=0.0)[0], [1 / 3] * 3)
+
+
+def test_adaptive_ensemble_averages_this_steps_predictions_of_the_last_k_chunks():
+    from geovla_jax.policy import AdaptiveEnsemble, ensemble_weights
+
+    rng = np.random.default_rng(0)
+    chunks = [rng.normal(size=(2, 16, 7)) for _ in range(6)]
+    it = iter(chunks)
+    strategy = AdaptiveEnsemble(horizon=3, alpha=0.1)
+    executed = [strategy(lambda: next(it)) for _ in range(6)]
+    np.testing.assert_allclose(executed[0], chunks[0][:, 0], rtol=1e-6)      # one prediction: itself
+    # Step 4: chunks 2, 3, 4 predicted it at their indices 2, 1, 0 (horizon 3 drops chunks 0, 1).
+    cand = np.stack([chunks[2][:, 2], chunks[3][:, 1], chunks[4][:, 0]], axis=1)
+    w = ensemble_weights(cand, 0.1)
+    np.testing.assert_allclose(executed[4], (w[..., None] * cand).sum(1), rtol=1e-6)
+    ref = cand[:, -1]
+    cos = (cand * ref[:, None]).sum(-1) / (np.linalg.norm(cand, axis=-1) * np.linalg.norm(ref, axis=-1)[:, None])
+    np.testing.assert_allclose(w, np.exp(0.1 * cos) / np.exp(0.1 * cos).sum(1, keepdims=True), rtol=1e-6)
