@@ -35,7 +35,7 @@ class NonFiniteError(RuntimeError):
 def check_config(config) -> None:
     """Fail before any compilation where a required input is missing."""
     vlm, data = config.model.vlm, config.data
-    if vlm.kind == "prismatic" and not vlm.checkpoint:
+    if not vlm.checkpoint:
         raise ConfigError("config.model.vlm.checkpoint is empty: set it to an HF-format OpenVLA checkpoint "
                           "directory (--config.model.vlm.checkpoint=/path/to/openvla-7b), or to 'none' for "
                           "random initialisation")

@@ -30,7 +30,6 @@ def _vit(width, depth, heads, mlp, patch, image_size, registers, layerscale, tim
 
 def _vlm_paper():
     return ml_collections.ConfigDict(dict(
-        kind="prismatic",             # prismatic | standin (small stand-in with the same contract)
         checkpoint="",                # path to an HF-format OpenVLA checkpoint dir; "" = random init
         image_size=224,
         dino=_vit(1024, 24, 16, 4096, 14, 224, 4, True, DINOV2_ID),
@@ -50,7 +49,6 @@ def _vlm_paper():
 
 def _vlm_tiny():
     c = _vlm_paper()
-    c.kind = "standin"   # until the Prismatic VLM lands, tiny runs the stand-in with the same contract
     c.checkpoint = "none"
     c.image_size = 32
     c.dino = _vit(32, 3, 2, 64, 8, 32, 4, True, "tiny-dinov2")
@@ -191,4 +189,17 @@ def get_config(arg: str = "paper") -> ml_collections.ConfigDict:
     t.mesh = ml_collections.ConfigDict(dict(data=1, fsdp=-1))   # -1 = all remaining devices
     t.fsdp_min_bytes = 4 * 2**20      # params >= 4 MiB are sharded along their largest divisible dim
     t.max_nonfinite = 10              # consecutive non-finite steps before training stops
+
+    # ---- evaluation (eval.py defaults; flags override) ----
+    e = c.eval = ml_collections.ConfigDict()
+    e.suite = "libero_spatial"        # MJX suite evaluated by default
+    e.episodes_per_task = 50          # LIBERO: 50 fixed initial states per task
+    e.batch_size = 8 if tiny else 64  # worlds stepped together (split to fit memory)
+    e.strategy = "open_loop"          # open_loop | ensemble (CogACT adaptive ensemble)
+    e.open_loop_steps = 8             # open loop: actions executed per predicted chunk
+    e.ensemble_horizon = 16           # adaptive ensemble: K chunks averaged per step
+    e.ensemble_alpha = 0.1            # adaptive ensemble: weights exp(alpha * cosine similarity)
+    e.image_size = 0                  # camera resolution; 0 = model.vlm.image_size
+    e.max_steps = 0                   # control steps per episode; 0 = the suite's LIBERO limit
+    e.num_videos = 2                  # rollouts saved as GIF
     return c

@@ -36,9 +36,9 @@ def frozen_prefixes(config) -> tuple:
     v = config.model.vlm
     out = []
     if v.freeze_vision:
-        out += ["params/vlm/dino", "params/vlm/siglip", "params/vlm/patch_embed"]
+        out += ["params/vlm/dino", "params/vlm/siglip"]
     if v.freeze_llm:
-        out += ["params/vlm/llm", "params/vlm/block", "params/vlm/embed"]
+        out += ["params/vlm/llm"]
     return tuple(out)
 
 

@@ -14,28 +14,7 @@ import flax.linen as nn
 from geovla_jax import diffusion
 from geovla_jax.models.dit import ActionExpert, MODE_FULL, MODE_GEO_ONLY, MODE_NAMES, MODE_VL_ONLY
 from geovla_jax.models.pen import make_point_encoder
-
-DINO_MEAN, DINO_STD = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)
-SIGLIP_MEAN = SIGLIP_STD = (0.5, 0.5, 0.5)
-
-
-def image_to_pixel_values(image):
-    """uint8 RGB [B,H,W,3] -> [B,H,W,6]: DINOv2-normalised ‖ SigLIP-normalised (Prismatic's input)."""
-    x = image.astype(jnp.float32) / 255.0
-    dino = (x - jnp.array(DINO_MEAN)) / jnp.array(DINO_STD)
-    siglip = (x - jnp.array(SIGLIP_MEAN)) / jnp.array(SIGLIP_STD)
-    return jnp.concatenate([dino, siglip], axis=-1)
-
-
-def make_vlm(config, dtype):
-    if config.kind == "standin":
-        from geovla_jax.models.standin_vlm import StandinVLM
-        return StandinVLM(config, dtype, name="vlm")
-    if config.kind == "prismatic":
-        from geovla_jax.models.prismatic import PrismaticVLM
-        return PrismaticVLM(config, dtype, name="vlm")
-    raise ValueError(f"model.vlm.kind must be 'prismatic' or 'standin', got {config.kind!r}")
-
+from geovla_jax.models.prismatic import PrismaticVLM, image_to_pixel_values
 
 class GeoVLA(nn.Module):
     config: object  # config.model
@@ -43,7 +22,7 @@ class GeoVLA(nn.Module):
     def setup(self):
         c = self.config
         dtype = jnp.dtype(c.compute_dtype)
-        self.vlm = make_vlm(c.vlm, dtype)
+        self.vlm = PrismaticVLM(c.vlm, dtype, name="vlm")
         self.point_encoder = make_point_encoder(c.pen, dtype, name="pen") if c.use_point_branch else None
         self.action_expert = ActionExpert(c.dit, c.action_dim, c.chunk, c.state_dim, dtype, name="action_expert")
 

@@ -1,0 +1,68 @@
+"""Shared pieces of the accelerator benchmarks: the environment line, the matmul peak, timing.
+
+Every script prints one line saying where and with what it ran, so a number pasted into
+BENCHMARKS.md carries its machine, date and versions.
+"""
+
+import datetime
+import os
+import sys
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+if ROOT not in sys.path:
+    sys.path.insert(0, ROOT)
+
+SPEC_PEAK_TFLOPS = {"H100": 989.0, "H200": 989.0}  # dense bf16 tensor-core peak (SXM)
+
+
+def environment() -> str:
+    import jax
+    dev = jax.devices()[0]
+    kind = getattr(dev, "device_kind", dev.platform)
+    return (f"date={datetime.date.today().isoformat()} device={kind} x{jax.device_count()} "
+            f"backend={jax.default_backend()} jax={jax.__version__} python={sys.version.split()[0]}")
+
+
+def spec_peak_tflops():
+    import jax
+    kind = getattr(jax.devices()[0], "device_kind", "")
+    for name, peak in SPEC_PEAK_TFLOPS.items():
+        if name in kind:
+            return peak
+    return None
+
+
+def time_fn(fn, *args, warmup=2, iters=10):
+    """Median wall seconds of fn(*args) (outputs blocked on), after `warmup` calls."""
+    import jax
+    for _ in range(warmup):
+        jax.block_until_ready(fn(*args))
+    times = []
+    for _ in range(iters):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t0)
+    times.sort()
+    return times[len(times) // 2]
+
+
+def measured_matmul_tflops(n=8192, chain=20):
+    """bf16 matmul throughput on this device: a chain of n×n products inside one jit."""
+    import jax
+    import jax.numpy as jnp
+    a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.bfloat16)
+    b = (jax.random.normal(jax.random.PRNGKey(1), (n, n), jnp.float32) / n ** 0.5).astype(jnp.bfloat16)
+
+    @jax.jit
+    def run(a, b):
+        return jax.lax.fori_loop(0, chain, lambda i, x: (x @ b).astype(jnp.bfloat16), a)
+
+    sec = time_fn(run, a, b, warmup=2, iters=5)
+    return 2 * n ** 3 * chain / sec / 1e12
+
+
+def peak_memory_gib():
+    import jax
+    stats = jax.devices()[0].memory_stats() or {}
+    return stats.get("peak_bytes_in_use", 0) / 2 ** 30
