@@ -18,7 +18,8 @@ Observation dict of `act` (batched numpy arrays, B rows):
                                            roll/pitch/yaw or axis-angle), fingers...   -- or instead:
   ee_pos [B, 3] and ee_rot [B, 3] (same format) or [B, 3, 3] (rotation matrix, base <- ee)
   instruction        list[str] of B strings (or one str for every row)
-  model_state        float   [B, S]        only when config.model.state_dim > 0 (raw, normalised here)
+  model_state        float   [B, S]        only when config.model.state_dim > 0 (raw, normalised here);
+                                           default: config.data.features.model_state read from the keys above
 
 Execution strategies turn chunks into one action per control step: `OpenLoop` (execute the first k
 actions of each chunk) and `AdaptiveEnsemble` (CogACT: average the predictions made for the current
@@ -79,8 +80,6 @@ def validate_observation(obs: Mapping, config) -> int:
     missing = [k for k in required if k not in obs]
     if "state" not in obs and not ("ee_pos" in obs and "ee_rot" in obs):
         missing.append("state (or ee_pos and ee_rot)")
-    if config.model.state_dim and "model_state" not in obs:
-        missing.append("model_state")
     if missing:
         raise ObservationError(f"observation is missing {missing}; it has {sorted(obs)}")
     image = _shape(obs, "image")
@@ -99,7 +98,7 @@ def validate_observation(obs: Mapping, config) -> int:
         if _shape(obs, "ee_rot") not in ((b, 3), (b, 3, 3)):
             raise ObservationError(f"observation['ee_rot'] must be [B={b}, 3] or [B={b}, 3, 3], "
                                    f"got {_shape(obs, 'ee_rot')}")
-    if config.model.state_dim:
+    if config.model.state_dim and "model_state" in obs:
         expect["model_state"] = (b, config.model.state_dim)
     for key, shape in expect.items():
         if _shape(obs, key) != shape:
@@ -138,8 +137,30 @@ def _device_inputs(obs, config) -> dict:
         out["ee_pos"] = np.asarray(obs["ee_pos"], np.float32)
         out["ee_rot"] = np.asarray(obs["ee_rot"], np.float32)
     if config.model.state_dim:
-        out["model_state"] = np.asarray(obs["model_state"], np.float32)
+        out["model_state"] = model_state(obs, config)
     return out
+
+
+def model_state(obs, config) -> np.ndarray:
+    """The condition state [B, S]: obs['model_state'], else config.data.features.model_state's paths read
+    from the observation by their last name (e.g. 'steps/observation/state[0:3]' -> obs['state'][:, 0:3])."""
+    from geovla_jax.data.rlds import parse_path
+
+    if "model_state" in obs:
+        return np.asarray(obs["model_state"], np.float32)
+    parts = []
+    for spec in config.data.features.model_state:
+        path, start, stop = parse_path(spec)
+        if path[-1] not in obs:
+            raise ObservationError(f"observation is missing 'model_state' (or {path[-1]!r} for the config's "
+                                   f"model_state path {spec!r})")
+        value = np.asarray(obs[path[-1]], np.float32)
+        parts.append(value.reshape(len(value), -1)[:, start:stop])
+    state = np.concatenate(parts, axis=-1) if parts else np.zeros((len(obs["image"]), 0), np.float32)
+    if state.shape[1] != config.model.state_dim:
+        raise ObservationError(f"model state from {tuple(config.data.features.model_state)} has {state.shape[1]} "
+                               f"dims, config.model.state_dim is {config.model.state_dim}")
+    return state
 
 
 class GeoVLAPolicy:
@@ -248,7 +269,14 @@ def restore_params(manager, step: int, config):
     except (ValueError, KeyError, FileNotFoundError) as e:
         raise CheckpointError(f"checkpoint step {step} in {manager.directory}: its params do not fit the "
                               f"model of its own config: {e}") from e
-    return out.state["params"]
+    params = out.state["params"]
+    missing = [jax.tree_util.keystr(k) for k, v in jax.tree_util.tree_leaves_with_path(params)
+               if isinstance(v, jax.ShapeDtypeStruct)]
+    if missing:
+        raise CheckpointError(f"checkpoint step {step} in {manager.directory} lacks {len(missing)} params of the "
+                              f"model its config builds (e.g. {missing[:3]}): was it written by another model "
+                              "version?")
+    return params
 
 
 # ---------------------------------------------------------------- execution strategies

@@ -203,3 +203,35 @@ def test_adaptive_ensemble_averages_this_steps_predictions_of_the_last_k_chunks(
     ref = cand[:, -1]
     cos = (cand * ref[:, None]).sum(-1) / (np.linalg.norm(cand, axis=-1) * np.linalg.norm(ref, axis=-1)[:, None])
     np.testing.assert_allclose(w, np.exp(0.1 * cos) / np.exp(0.1 * cos).sum(1, keepdims=True), rtol=1e-6)
+
+
+def test_a_checkpoint_of_another_model_is_refused_naming_the_missing_params(saved, tiny_config):
+    from geovla_jax import checkpoints
+    from geovla_jax.checkpoints import CheckpointError
+    from geovla_jax.policy import restore_params
+
+    config, _, manager, step = checkpoints.load_for_inference(saved[0])
+    other = config.copy_and_resolve_references()
+    other.model.dit.depth = config.model.dit.depth + 1
+    try:
+        with pytest.raises(CheckpointError, match=r"lacks \d+ params .*action_expert"):
+            restore_params(manager, step, other)
+    finally:
+        manager.close()
+
+
+def test_model_state_is_read_from_the_configured_observation_fields(tiny_config):
+    from geovla_jax.policy import ObservationError, model_state
+
+    config = tiny_config.copy_and_resolve_references()
+    config.model.state_dim = 5
+    config.data.features.model_state = ("steps/observation/state[0:3]", "steps/observation/gripper")
+    obs = {"image": np.zeros((2, 4, 4, 3), np.uint8), "state": np.arange(16, dtype=np.float32).reshape(2, 8),
+           "gripper": np.array([[1.0, 2.0], [3.0, 4.0]], np.float32)}
+    np.testing.assert_array_equal(model_state(obs, config), [[0, 1, 2, 1, 2], [8, 9, 10, 3, 4]])
+    np.testing.assert_array_equal(model_state(dict(obs, model_state=np.ones((2, 5))), config), np.ones((2, 5)))
+    with pytest.raises(ObservationError, match="'gripper'"):
+        model_state({k: v for k, v in obs.items() if k != "gripper"}, config)
+    config.model.state_dim = 4
+    with pytest.raises(ObservationError, match="has 5 dims, config.model.state_dim is 4"):
+        model_state(obs, config)
