@@ -104,7 +104,7 @@ def test_env_observation_matches_the_batch_contract_and_projection(goal_env):
     assert obs["depth"].dtype == np.float32 and obs["depth"].shape == (n, SIZE, SIZE)
     assert obs["camera_intrinsics"].shape == (n, 3, 3) and obs["camera_extrinsics"].shape == (n, 4, 4)
     assert obs["state"].shape == (n, 8)
-    np.testing.assert_allclose(obs["camera_intrinsics"][0], geometry.intrinsics_from_fov(SIZE, SIZE, 55.0))
+    np.testing.assert_allclose(obs["camera_intrinsics"][0], geometry.intrinsics_from_fov(SIZE, SIZE, camera.CameraSpec().fovy_deg))
     # The red cube's centre projects (u = column, v = row) onto a red pixel a little in front of it.
     q = goal_env.core.index.object_qpos[0]
     centre = np.asarray(state.data.qpos)[:, q:q + 3]

@@ -291,9 +291,9 @@ class Env:
         if init_ids.max() >= suites.NUM_INITS:
             raise ValueError(f"reset: init_ids must be < {suites.NUM_INITS}, got {init_ids}")
         base = jax.random.PRNGKey(suites.suite_seed(self.suite))
-        fixed = [jax.random.fold_in(jax.random.fold_in(base, int(t)), int(i)) for t, i in zip(task_ids, init_ids)]
         fresh = jax.random.split(rng, len(task_ids))
-        keys = jnp.stack([fresh[k] if i < 0 else fixed[k] for k, i in enumerate(init_ids)])
+        keys = jnp.stack([fresh[k] if i < 0 else jax.random.fold_in(jax.random.fold_in(base, int(t)), int(i))
+                          for k, (t, i) in enumerate(zip(task_ids, init_ids))])
         arrays = {k: jnp.asarray(v[task_ids]) for k, v in self.arrays(variation).items()}
         return self.core.reset_fn(keys, arrays, jnp.asarray(task_ids), jnp.asarray(init_ids))
 
