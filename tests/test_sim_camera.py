@@ -87,7 +87,7 @@ def test_rays_that_miss_everything_have_zero_depth_and_black_colour():
     d = mjx.kinematics(mx, mjx.make_data(mx))
     K = geometry.intrinsics_from_fov(8, 8, 40.0)
     up = geometry.look_at((0.0, 0.0, 0.5), (1.0, 0.0, 1.5))      # looking at the sky
-    image, depth = camera.render(mx, d, K, up, 8, 8)
+    image, depth = jax.jit(camera.render, static_argnums=(4, 5))(mx, d, K, up, 8, 8)
     assert np.all(np.asarray(depth) == 0) and np.all(np.asarray(image) == 0)
 
 
@@ -104,7 +104,8 @@ def test_env_observation_matches_the_batch_contract_and_projection(goal_env):
     assert obs["depth"].dtype == np.float32 and obs["depth"].shape == (n, SIZE, SIZE)
     assert obs["camera_intrinsics"].shape == (n, 3, 3) and obs["camera_extrinsics"].shape == (n, 4, 4)
     assert obs["state"].shape == (n, 8)
-    np.testing.assert_allclose(obs["camera_intrinsics"][0], geometry.intrinsics_from_fov(SIZE, SIZE, camera.CameraSpec().fovy_deg))
+    np.testing.assert_allclose(obs["camera_intrinsics"][0],
+                               geometry.intrinsics_from_fov(SIZE, SIZE, camera.CameraSpec().fovy_deg))
     # The red cube's centre projects (u = column, v = row) onto a red pixel a little in front of it.
     q = goal_env.core.index.object_qpos[0]
     centre = np.asarray(state.data.qpos)[:, q:q + 3]

@@ -29,8 +29,8 @@ class CameraSpec:
     height: int = 224
     width: int = 224
     fovy_deg: float = 55.0
-    eye: tuple = (0.62, 0.0, 0.58)
-    target: tuple = (-0.06, 0.0, 0.04)
+    eye: tuple = (0.58, 0.0, 0.6)
+    target: tuple = (-0.04, 0.0, 0.0)
 
     def intrinsics(self):
         """K [3,3] with cx = (W-1)/2, cy = (H-1)/2, f from the vertical fov."""

@@ -96,7 +96,7 @@ def _world_action(core: Core, data, sizes, rgba, goals, es, noise_scale):
                                      knob_dir * (knob_q - knob_goal) > 0))
 
     half_a = 0.5 * (top[a] - bottom[a])
-    place = jnp.concatenate([xy[b], (top[b] + half_a + 0.008)[None]])
+    place = jnp.concatenate([xy[b], (top[b] + half_a + 0.006)[None]])
     above = lambda p: jnp.concatenate([p[:2], zt[None]])
     wps = jnp.stack([above(target), target, target, manip_wp, above(place), place,
                      jnp.where(is_pick, place, ee), lift_wp])

@@ -157,11 +157,12 @@ def build_mjcf(spec: SceneSpec = SceneSpec()) -> str:
     asset = ET.SubElement(root, "asset")
     ET.SubElement(asset, "material", dict(name="table_mat", rgba=_fmt(spec.table_rgba)))  # mjx.ray needs one
     world = ET.SubElement(root, "worldbody")
-    _geom(world, "table", "plane", (0.7, 0.7, 0.05), (0, 0, 0), spec.table_rgba, SURFACE)
+    _geom(world, "table", "plane", (1.5, 1.5, 0.05), (0, 0, 0), spec.table_rgba, SURFACE)
     _gripper(world)
     for slot, shape, half, rgba in zip(OBJECT_SLOTS, OBJECT_SHAPES, spec.object_half, spec.object_rgba):
         body = ET.SubElement(world, "body", dict(name=slot, pos=_fmt((0.9, 0, 0.05))))
-        ET.SubElement(body, "freejoint", dict(name=slot))
+        # Rotational damping: a carried object hangs from its centre and must not keep spinning.
+        ET.SubElement(body, "joint", dict(name=slot, type="free", damping="0.002"))
         size = half if shape == "box" else half[:1]
         _geom(body, slot, shape, size, (0, 0, 0), rgba, OBJECT, density="600", friction="1 0.01 0.001")
     plate = ET.SubElement(world, "body", dict(name="plate", mocap="true", pos=_fmt((0, 0, HIDDEN_Z))))
