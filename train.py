@@ -79,8 +79,11 @@ def _writer(workdir):
     return SummaryWriter(os.path.join(workdir, "tensorboard"))
 
 
-def train(config, workdir: str, stop: StopSignal | None = None, progress: bool = True):
-    """Train to config.train.steps (or until a stop signal); returns the final host-side metrics."""
+def train(config, workdir: str, stop: StopSignal | None = None, progress: bool = True, data=None):
+    """Train to config.train.steps (or until a stop signal); returns (state, final host-side metrics).
+
+    data: optional (iterator of this process's numpy batches, statistics) replacing the configured source.
+    """
     import jax
     import numpy as np
     from tqdm import tqdm
@@ -91,7 +94,7 @@ def train(config, workdir: str, stop: StopSignal | None = None, progress: bool =
     check_config(config)
     parallel.initialize_distributed()
     mesh = parallel.make_mesh(config.train.mesh)
-    data, stats = make_data(config, config.seed)
+    data, stats = make_data(config, config.seed) if data is None else data
     first = next(data)
     trainer = Trainer(config, mesh, first)
     ckpt = checkpoints.Checkpointer(workdir, config)

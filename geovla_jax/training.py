@@ -83,8 +83,14 @@ def train_step(config, model: GeoVLA, state: TrainState, batch):
     """One optimizer step; returns (new_state, metrics). Pure: jit and shard it from outside."""
     rng, step_rng = jax.random.split(state.rng)
     step_rng = jax.random.fold_in(step_rng, state.step)
-    (loss, metrics), grads = jax.value_and_grad(
-        lambda p: compute_loss(model, p, batch, step_rng, config), has_aux=True)(state.params)
+    mask = trainable_mask(state.params, config) if frozen_prefixes(config) else None
+
+    def loss_fn(params):
+        if mask is not None:  # no backward pass into frozen parts: their gradients are zeros XLA folds away
+            params = jax.tree.map(lambda x, m: x if m else jax.lax.stop_gradient(x), params, mask)
+        return compute_loss(model, params, batch, step_rng, config)
+
+    (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
     optimizer = make_optimizer(config, state.params)
     updates, new_opt = optimizer.update(grads, state.opt_state, state.params)
     new_params = optax.apply_updates(state.params, updates)

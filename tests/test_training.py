@@ -83,16 +83,6 @@ def test_two_processes_of_two_devices_match_one_process_of_four(one_process_runs
     _assert_same(multi, single)
 
 
-@pytest.fixture(scope="module")
-def compile_cache(tmp_path_factory):
-    """Persistent XLA cache: the repeated train() calls below compile the same step once."""
-    old = jax.config.jax_compilation_cache_dir
-    jax.config.update("jax_compilation_cache_dir", str(tmp_path_factory.mktemp("xla_cache")))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    yield
-    jax.config.update("jax_compilation_cache_dir", old)
-
-
 def _tiny(steps):
     from configs import libero
     config = libero.get_config("tiny")
@@ -107,7 +97,7 @@ def _params(state):
             for p, v in jax.tree_util.tree_flatten_with_path(jax.device_get(state.params))[0]}
 
 
-def test_stopping_and_resuming_gives_identical_params(tmp_path, compile_cache):
+def test_stopping_and_resuming_gives_identical_params(tmp_path):
     import train
     straight, _ = train.train(_tiny(5), str(tmp_path / "a"), progress=False)
     first, m1 = train.train(_tiny(3), str(tmp_path / "b"), progress=False)
@@ -135,3 +125,30 @@ def test_paper_config_fails_fast_naming_the_fields_to_set(tmp_path):
     config.data.data_dir = str(tmp_path / "missing")
     with pytest.raises(train.ConfigError, match="does not exist"):
         train.check_config(config)
+
+
+def test_frozen_vision_and_llm_stay_fixed_while_the_rest_trains():
+    from configs import libero
+    from geovla_jax import parallel
+    from geovla_jax.data.synthetic import synthetic_batch
+    from geovla_jax.training import Trainer
+    config = libero.get_config("tiny")
+    config.model.vlm.freeze_vision = config.model.vlm.freeze_llm = True
+    config.train.global_batch = 4
+    batch = synthetic_batch(config, 4)
+    trainer = Trainer(config, parallel.make_mesh(config.train.mesh, jax.devices()[:1]), batch)
+    state = trainer.init_state(0)
+    before = jax.device_get(state.params["params"])
+    for _ in range(2):
+        state, _ = trainer.step(state, trainer.global_batch(batch))
+    after = jax.device_get(state.params["params"])
+    change = lambda *path: max(float(np.abs(a - b).max()) for a, b in zip(
+        jax.tree.leaves(_get(before, path)), jax.tree.leaves(_get(after, path))))
+    assert change("vlm", "dino") == change("vlm", "siglip") == change("vlm", "llm") == 0.0
+    assert change("vlm", "projector") > 0 and change("pen") > 0 and change("action_expert") > 0
+
+
+def _get(tree, path):
+    for k in path:
+        tree = tree[k]
+    return tree

@@ -1,0 +1,129 @@
+"""Training survives faults: SIGKILL at random points, SIGTERM, and non-finite steps."""
+
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+STEPS = 12
+
+
+def _cmd(workdir, steps=STEPS):
+    return [sys.executable, os.path.join(ROOT, "train.py"), "--config=configs/libero.py:tiny",
+            f"--workdir={workdir}", f"--config.train.steps={steps}", "--config.train.ckpt_every=1",
+            "--config.train.log_every=1", "--config.train.max_to_keep=2"]
+
+
+@pytest.fixture(scope="module")
+def env():
+    # conftest's persistent compilation cache is inherited: restarts skip the compile.
+    return dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=ROOT)
+
+
+def _final_params(workdir):
+    from geovla_jax import checkpoints
+    from geovla_jax.policy import restore_params
+    config, _, manager, step = checkpoints.load_for_inference(str(workdir))
+    try:
+        params = restore_params(manager, step, config)
+    finally:
+        manager.close()
+    return step, jax.tree.map(np.asarray, params)
+
+
+def _steps_saved(workdir):
+    d = os.path.join(workdir, "checkpoints")
+    return sorted(int(x) for x in os.listdir(d) if x.isdigit()) if os.path.isdir(d) else []
+
+
+def test_sigkill_at_random_points_then_resume_matches_an_uninterrupted_run(tmp_path, env):
+    ref = tmp_path / "ref"
+    subprocess.run(_cmd(ref), cwd=ROOT, env=env, check=True, capture_output=True, timeout=900)
+    rng = random.Random(0)
+    run = tmp_path / "killed"
+    kills = 0
+    while kills < 3:
+        proc = subprocess.Popen(_cmd(run), cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        start = _steps_saved(run)[-1:] or [0]
+        # wait until this run has made progress, then kill it at a random moment
+        deadline = time.time() + 600
+        while time.time() < deadline and proc.poll() is None and (_steps_saved(run)[-1:] or [0])[0] <= start[0]:
+            time.sleep(0.2)
+        time.sleep(rng.uniform(0.0, 1.5))
+        if proc.poll() is not None:
+            break  # finished before we could kill it
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        kills += 1
+        # the newest checkpoint left behind is complete and readable (orbax renames only finished saves)
+        if _steps_saved(run):
+            step, _ = _final_params(run)
+            assert step == _steps_saved(run)[-1]
+    assert kills >= 3, "the run finished before it could be killed three times; raise STEPS"
+    subprocess.run(_cmd(run), cwd=ROOT, env=env, check=True, capture_output=True, timeout=900)
+    step_a, a = _final_params(ref)
+    step_b, b = _final_params(run)
+    assert step_a == step_b == STEPS
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_sigterm_saves_and_exits_zero(tmp_path, env):
+    run = tmp_path / "term"
+    proc = subprocess.Popen(_cmd(run, steps=10_000), cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    deadline = time.time() + 600
+    while time.time() < deadline and not _steps_saved(run):
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGTERM)
+    out, _ = proc.communicate(timeout=300)
+    assert proc.returncode == 0, out[-3000:]
+    saved = _steps_saved(run)
+    assert saved and saved[-1] < 10_000
+    step, _ = _final_params(run)
+    assert step == saved[-1]
+
+
+def test_non_finite_steps_are_skipped_counted_and_then_stop_training(tmp_path):
+    from configs import libero
+    from geovla_jax import parallel
+    from geovla_jax.data.synthetic import synthetic_batch
+    from geovla_jax.training import Trainer
+    config = libero.get_config("tiny")
+    config.train.global_batch = 4
+    good = synthetic_batch(config, 4)
+    bad = dict(good, actions=np.full_like(good["actions"], np.nan))
+    trainer = Trainer(config, parallel.make_mesh(config.train.mesh, jax.devices()[:1]), good)
+    state = trainer.init_state(0)
+    before = jax.device_get(state.params)
+    state, metrics = trainer.step(state, trainer.global_batch(bad))
+    assert float(metrics["finite"]) == 0.0
+    assert int(state.nonfinite_steps) == 1 and int(state.nonfinite_total) == 1
+    for x, y in zip(jax.tree.leaves(before), jax.tree.leaves(jax.device_get(state.params))):
+        np.testing.assert_array_equal(x, y)
+    state, metrics = trainer.step(state, trainer.global_batch(good))
+    assert float(metrics["finite"]) == 1.0 and int(state.nonfinite_steps) == 0 and int(state.nonfinite_total) == 1
+    assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(state.params))
+
+
+def test_consecutive_non_finite_steps_stop_training_with_a_checkpoint_and_a_clear_error(tmp_path):
+    import train
+    from configs import libero
+    from geovla_jax.data.synthetic import synthetic_batches, synthetic_statistics
+    config = libero.get_config("tiny")
+    config.train.max_nonfinite = 2
+    config.train.steps = 50
+    # finite-looking validity flags over NaN points: the loss and gradients become NaN
+    poisoned = (dict(b, points=np.full_like(b["points"], np.nan))
+                for b in synthetic_batches(config, config.train.global_batch))
+    with pytest.raises(train.NonFiniteError, match="2 consecutive steps"):
+        train.train(config, str(tmp_path), data=(poisoned, synthetic_statistics(config)), progress=False)
+    assert _steps_saved(tmp_path) == [2]
