@@ -108,6 +108,44 @@ def test_policy_output_of_the_wrong_shape_is_rejected(env):
         evaluate(bad, SUITE, episodes_per_task=2, task_ids=TASKS, env=env, max_steps=2, progress=False)
 
 
+def test_camera_sweep_evaluates_every_level_with_the_camera_moved(env):
+    from geovla_jax.evaluation import comparison_table, sweep_variation
+
+    seen = {}
+
+    class Recorder:
+        level = None
+
+        def act(self, obs):
+            seen.setdefault(self.level, (obs["camera_extrinsics"][0].copy(), obs["image"][0].copy()))
+            return np.zeros((len(obs["image"]), 16, 7), np.float32)
+
+    rec = Recorder()
+    levels = []
+    original = env.reset
+
+    def reset(rng, t, i, variation=None):      # note which level each rollout runs at
+        rec.level = variation["level"]
+        levels.append(variation["level"])
+        return original(rng, t, i, variation=variation)
+
+    env.reset = reset
+    try:
+        out = sweep_variation(rec, SUITE, "camera", episodes_per_task=EPISODES, task_ids=TASKS, env=env,
+                              batch_size=4, max_steps=1, progress=False)
+    finally:
+        del env.reset
+    assert list(out) == ["0", "15", "30", "45"] and levels == [0, 15, 30, 45]
+    assert all(r["variation"]["kind"] == "camera" for r in out.values())
+    eye = {lvl: ext[:3, 3] for lvl, (ext, _) in seen.items()}
+    # Rotated about a vertical axis: the eye keeps its height, moves sideways, and the view changes.
+    assert all(abs(eye[lvl][2] - eye[0][2]) < 1e-5 for lvl in eye)
+    assert all(np.linalg.norm(eye[lvl][:2] - eye[0][:2]) > 0.02 for lvl in (15, 30, 45))
+    assert not np.array_equal(seen[0][1], seen[45][1])
+    table = comparison_table({f"camera = {k}": v for k, v in out.items()}, "camera")
+    assert table.count("| camera = ") == 4
+
+
 def test_tables_and_report_files_hold_the_results(tmp_path):
     from geovla_jax.evaluation import comparison_table, results_table, write_report
 
