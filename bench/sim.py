@@ -71,6 +71,7 @@ def bench_batch(env, n: int, steps: int) -> dict:
 def bench_cpu_mujoco(env, seconds: float = 2.0) -> dict:
     state = env.reset(jax.random.PRNGKey(0), np.zeros(1, int), np.zeros(1, int))
     m = scene.load_model()
+    m.opt.jacobian = env.core.model.opt.jacobian
     m.geom_size[env.core.index.resizable_geom] = np.asarray(state.sizes[0])
     d = mujoco.MjData(m)
     d.qpos[:] = np.asarray(state.data.qpos[0])

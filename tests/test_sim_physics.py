@@ -21,6 +21,7 @@ def goal_env():
 def _cpu_copy(core, state, w):
     """The same world on CPU MuJoCo: per-world sizes/colours into the MjModel, state into MjData."""
     m = scene.load_model()
+    m.opt.jacobian = core.model.opt.jacobian
     m.geom_size[core.index.resizable_geom] = np.asarray(state.sizes[w])
     m.geom_rgba[:] = np.asarray(state.rgba[w])
     d = mujoco.MjData(m)

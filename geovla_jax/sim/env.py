@@ -255,6 +255,9 @@ class Core:
 def get_core(image_size: int = 224, substeps: int = SUBSTEPS) -> Core:
     """Shared per (image size, substeps): every Env of that size reuses the same compiled functions."""
     model = scene.load_model()
+    # Sparse mass matrix on CPU: avoids a batched-LAPACK-Cholesky deadlock there (see scene.py).
+    model.opt.jacobian = (mujoco.mjtJacobian.mjJAC_SPARSE if jax.default_backend() == "cpu"
+                          else mujoco.mjtJacobian.mjJAC_DENSE)
     return Core(model=model, mx=mjx.put_model(model), index=scene.scene_index(model),
                 cam=camera.CameraSpec(height=image_size, width=image_size), substeps=substeps)
 

@@ -11,9 +11,10 @@ Contact design (keeps MJX's dense solver small): three collision classes by cont
   OBJECT  (the three free objects):                                            contype 1, conaffinity 3
   VISUAL  (robot, container walls, cabinet carcass, knob, stand):              contype 0, conaffinity 0
 so objects touch surfaces and each other and nothing else is ever tested, and MJX's broad phase keeps
-only the nearest `max_geom_pairs` pairs of each geom-type group. `jacobian="sparse"` keeps the mass
-matrix factorisation out of LAPACK: on CPU, two batched LAPACK Cholesky kernels running concurrently
-deadlock XLA's small thread pool once the batch is large (seen at 100 worlds on 2 cores).
+only the nearest `max_geom_pairs` pairs of each geom-type group. On CPU `env.get_core` switches the
+mass matrix to sparse (`opt.jacobian`), which keeps its factorisation out of LAPACK: two batched LAPACK
+Cholesky kernels running concurrently deadlock XLA's small CPU thread pool once the batch is large
+(seen at 100 worlds on 2 cores); accelerators keep the dense default.
 
 Grasping (documented simplification): the two fingers are real actuated slide joints, but they do not
 collide. A grasp is an MJX equality constraint (`connect`, 3 rows) between the end-effector point and
@@ -150,7 +151,7 @@ def build_mjcf(spec: SceneSpec = SceneSpec()) -> str:
     """The scene as an MJCF string (table, gripper, 3 free objects, containers, drawer, knob)."""
     root = ET.Element("mujoco", dict(model="geovla_tabletop"))
     ET.SubElement(root, "compiler", dict(angle="radian", autolimits="true"))
-    ET.SubElement(root, "option", dict(timestep=str(TIMESTEP), iterations="6", ls_iterations="8", jacobian="sparse",
+    ET.SubElement(root, "option", dict(timestep=str(TIMESTEP), iterations="6", ls_iterations="8",
                                        gravity="0 0 -9.81"))
     custom = ET.SubElement(root, "custom")
     ET.SubElement(custom, "numeric", dict(name="max_geom_pairs", data=str(spec.max_geom_pairs)))
