@@ -202,4 +202,5 @@ def get_config(arg: str = "paper") -> ml_collections.ConfigDict:
     e.image_size = 0                  # camera resolution; 0 = model.vlm.image_size
     e.max_steps = 0                   # control steps per episode; 0 = the suite's LIBERO limit
     e.num_videos = 2                  # rollouts saved as GIF
+    c.lock()  # a misspelt field is an error, not a silently new setting
     return c
