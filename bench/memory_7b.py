@@ -67,9 +67,12 @@ def main():
               "generated_code_size_in_bytes")
     for f in fields:
         print(f"  {f:32s} {getattr(mem, f, 0) / gib:8.2f} GiB")
-    peak = getattr(mem, "peak_memory_in_bytes", 0) or (
-        mem.argument_size_in_bytes + mem.output_size_in_bytes - mem.alias_size_in_bytes + mem.temp_size_in_bytes)
-    print(f"per-device peak estimate: {peak / gib:.2f} GiB ({peak / 1e9:.2f} GB); fits 80 GB: {peak < 80e9}")
+    # Live at the peak: the inputs (state + batch), the outputs not aliased to donated inputs, and XLA's
+    # temporaries. (The CPU backend's own peak_memory_in_bytes counts the arguments only.)
+    peak = (mem.argument_size_in_bytes + mem.output_size_in_bytes - mem.alias_size_in_bytes
+            + mem.temp_size_in_bytes)
+    print(f"per-device peak estimate: {peak / gib:.2f} GiB ({peak / 1e9:.2f} GB); "
+          f"fits 80 GB: {peak < 80e9}; within the 70 GB goal: {peak < 70e9}")
 
 
 if __name__ == "__main__":
