@@ -83,3 +83,20 @@ def test_no_moe_routing_has_a_single_dense_ffn(moe_inputs):
     assert set(params["params"]) == {"dense"}
     with pytest.raises(ValueError, match="sparse"):
         MoeFfn("sparse", 32).init(jax.random.PRNGKey(3), moe_inputs, None)
+
+
+def test_state_condition_token_carries_the_state_and_is_dropped_under_uncond(tiny_config):
+    from geovla_jax.models.dit import ActionExpert
+    expert = ActionExpert(tiny_config.model.dit, action_dim=7, chunk=16, state_dim=3)
+    x = jax.random.normal(jax.random.PRNGKey(0), (2, 16, 7))
+    t = jnp.array([5, 50])
+    f_vl, f_geo = jnp.ones((2, 8)), jnp.ones((2, 6))
+    modes, cond = jnp.zeros((2,), jnp.int32), jnp.zeros((2,), bool)
+    s1, s2 = jnp.zeros((2, 3)), jnp.ones((2, 3))
+    params = expert.init(jax.random.PRNGKey(1), x, t, f_vl, f_geo, modes, cond, s1)
+    head = params["params"]["head"]
+    head["kernel"] = jax.random.normal(jax.random.PRNGKey(2), head["kernel"].shape)
+    run = lambda s, u: expert.apply(params, x, t, f_vl, f_geo, modes, u, s)[0]
+    assert float(jnp.abs(run(s1, cond) - run(s2, cond)).max()) > 1e-4
+    unc = jnp.ones((2,), bool)
+    np.testing.assert_array_equal(run(s1, unc), run(s2, unc))  # guidance's uncond branch ignores the state
