@@ -11,6 +11,7 @@ JAX_PROCESS_ID, or SLURM), each reads its own share of the data.
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import signal
@@ -88,7 +89,7 @@ def train(config, workdir: str, stop: StopSignal | None = None, progress: bool =
     import numpy as np
     from tqdm import tqdm
 
-    from geovla_jax import checkpoints, parallel
+    from geovla_jax import checkpoints, flops, parallel
     from geovla_jax.training import Trainer
 
     check_config(config)
@@ -110,6 +111,8 @@ def train(config, workdir: str, stop: StopSignal | None = None, progress: bool =
         for _ in range(start - 1):
             next(data)
     writer = _writer(workdir)
+    peak_tflops = config.train.peak_tflops
+    step_flops = flops.train_step_flops(config)
     bar = tqdm(total=config.train.steps, initial=start, disable=not progress or jax.process_index() != 0,
                dynamic_ncols=True, desc="train")
     metrics, last = {}, {}
@@ -128,10 +131,15 @@ def train(config, workdir: str, stop: StopSignal | None = None, progress: bool =
                 last["samples_per_s"] = last["steps_per_s"] * config.train.global_batch
                 last["nonfinite_total"] = int(state.nonfinite_total)
                 t0, s0 = time.time(), step
+                if peak_tflops:
+                    last["mfu"] = step_flops * last["steps_per_s"] / (peak_tflops * 1e12 * jax.device_count())
                 bar.set_postfix(loss=f"{last['loss']:.4f}", rate=f"{last['steps_per_s']:.2f}/s")
                 if writer is not None:
                     for k, v in last.items():
                         writer.add_scalar(f"train/{k}", v, step)
+                if jax.process_index() == 0:  # the same scalars as JSON lines, readable without TensorBoard
+                    with open(os.path.join(workdir, "metrics.jsonl"), "a") as f:
+                        f.write(json.dumps(dict(last, step=step)) + "\n")
             if int(state.nonfinite_steps) >= config.train.max_nonfinite:
                 ckpt.save(step, state, stats, force=True)
                 raise NonFiniteError(

@@ -189,6 +189,7 @@ def get_config(arg: str = "paper") -> ml_collections.ConfigDict:
     t.mesh = ml_collections.ConfigDict(dict(data=1, fsdp=-1))   # -1 = all remaining devices
     t.fsdp_min_bytes = 4 * 2**20      # params >= 4 MiB are sharded along their largest divisible dim
     t.max_nonfinite = 10              # consecutive non-finite steps before training stops
+    t.peak_tflops = 0.0               # per-device bf16 peak for the logged MFU (989 for H100/H200); 0 = off
 
     # ---- evaluation (eval.py defaults; flags override) ----
     e = c.eval = ml_collections.ConfigDict()

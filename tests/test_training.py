@@ -152,3 +152,23 @@ def _get(tree, path):
     for k in path:
         tree = tree[k]
     return tree
+
+
+def test_tiny_model_loss_falls_on_a_real_rlds_dataset(tmp_path):
+    import train
+    from geovla_jax.data import rlds_writer
+    from geovla_jax.data.toy_episodes import SIZE, make_episode
+    rlds_writer.write_rlds_dataset([make_episode(i, 12) for i in range(6)], data_dir=tmp_path / "data", name="toy",
+                                   image_shape=(SIZE, SIZE, 3), depth_shape=(SIZE, SIZE))
+    config = _tiny(60)
+    config.data.source, config.data.data_dir = "rlds", str(tmp_path / "data")
+    config.data.datasets = (("toy", 1.0),)
+    config.data.shuffle_buffer = 100
+    config.train.ckpt_every = 1000
+    train.train(config, str(tmp_path / "work"), progress=False)
+    import json
+    with open(tmp_path / "work" / "metrics.jsonl") as f:
+        losses = [json.loads(line)["loss"] for line in f]
+    assert len(losses) == 60
+    first, last = np.mean(losses[:5]), np.mean(losses[-10:])
+    assert last < 0.6 * first, f"loss fell only from {first:.3f} to {last:.3f}"
