@@ -27,16 +27,15 @@ def _observation(b=3, size=32, seed=0):
 
 
 @pytest.fixture(scope="module")
-def saved(tmp_path_factory, tiny_config, tiny_batch):
-    """(checkpoint dir, saved TrainState) of the tiny model, with a non-zero output head."""
+def saved(tmp_path_factory, tiny_config, tiny_model):
+    """(checkpoint dir, saved TrainState) of the session's tiny model, as train.py writes it."""
     from geovla_jax import checkpoints
-    from geovla_jax.models.geovla import GeoVLA
-    from geovla_jax.training import create_train_state
+    from geovla_jax.training import TrainState, make_optimizer
 
-    model = GeoVLA(tiny_config.model)
-    state = jax.jit(lambda r: create_train_state(tiny_config, model, tiny_batch, r))(jax.random.PRNGKey(0))
-    head = state.params["params"]["action_expert"]["head"]
-    head["kernel"] = 0.05 * jax.random.normal(jax.random.PRNGKey(1), head["kernel"].shape)
+    params = tiny_model[1]
+    zero = jnp.zeros((), jnp.int32)
+    state = TrainState(step=zero + 3, params=params, opt_state=make_optimizer(tiny_config, params).init(params),
+                       rng=jax.random.PRNGKey(0), nonfinite_steps=zero, nonfinite_total=zero)
     workdir = str(tmp_path_factory.mktemp("policy_ckpt"))
     ckpt = checkpoints.Checkpointer(workdir, tiny_config)
     ckpt.save(3, state, STATS, force=True)
