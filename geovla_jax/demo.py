@@ -1,6 +1,6 @@
 """The embedded demo: generate -> train the tiny GeoVLA on CPU -> evaluate against random actions.
 
-    python -m geovla_jax.demo                       # about 15 minutes on 2 CPU cores, first run
+    python -m geovla_jax.demo                       # from the repo root; 12 CPU-minutes, first run
     python -m geovla_jax.demo --workdir=runs/demo2  # a fresh training run (the dataset stays cached)
 
 1. Expert demonstrations of two `libero_goal` tasks with one fixed layout and different goals ("open the
