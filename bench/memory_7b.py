@@ -54,7 +54,7 @@ def main():
                          trainer.abstract_state, trainer.state_sharding)
     batch = jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s),
                          trainer.abstract_batch, trainer.batch_shardings)
-    lowered = trainer.step.lower(state, batch)
+    lowered = trainer.lower(state, batch)
     t_lower = time.time() - t0
     compiled = lowered.compile()
     t_compile = time.time() - t0 - t_lower

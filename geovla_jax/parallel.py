@@ -8,6 +8,7 @@ reduce-scatters gradients, which is FSDP/ZeRO-3 expressed as shardings on a plai
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 
@@ -94,13 +95,29 @@ def check_batch_divisible(global_batch: int, mesh: Mesh) -> None:
         raise MeshError(f"train.global_batch={global_batch} is not divisible by the {jax.process_count()} processes")
 
 
-def constrain_activations(x, mesh_axes=BATCH_AXES):
-    """Pin an activation's batch axis to the data axes inside a jitted step (no-op without a mesh).
+_ACTIVATION_MESH: list = []  # the mesh whose batch axes activations are pinned to while tracing
 
-    Used in the LLM blocks so that XLA keeps activations batch-sharded instead of gathering them
-    alongside the FSDP weights.
-    """
+
+@contextlib.contextmanager
+def activation_mesh(mesh: Mesh):
+    """While tracing under this context, `constrain_activations` pins batch axes to `mesh`."""
+    _ACTIVATION_MESH.append(mesh)
     try:
-        return jax.lax.with_sharding_constraint(x, P(mesh_axes))
-    except (RuntimeError, ValueError):
+        yield
+    finally:
+        _ACTIVATION_MESH.pop()
+
+
+def constrain_activations(x):
+    """Pin an activation's leading (batch) axis to ('data', 'fsdp') inside a traced train step.
+
+    Called at the input of every LLM block, so that XLA keeps activations batch-sharded instead of
+    gathering them beside the FSDP weights. A no-op outside `activation_mesh` (inference, tests of
+    single modules) and when the batch does not divide over the mesh.
+    """
+    if not _ACTIVATION_MESH:
         return x
+    mesh = _ACTIVATION_MESH[-1]
+    if mesh.devices.size == 1 or x.shape[0] % mesh.devices.size:
+        return x
+    return jax.lax.with_sharding_constraint(x, NamedSharding(mesh, P(BATCH_AXES)))

@@ -267,8 +267,9 @@ def restore_params(manager, step: int, config):
         out = manager.restore(step, args=ocp.args.Composite(state=ocp.args.PyTreeRestore(
             item=target, restore_args=ocp.checkpoint_utils.construct_restore_args(target), partial_restore=True)))
     except (ValueError, KeyError, FileNotFoundError) as e:
-        raise CheckpointError(f"checkpoint step {step} in {manager.directory}: its params do not fit the "
-                              f"model of its own config: {e}") from e
+        raise CheckpointError(f"checkpoint step {step} in {manager.directory} cannot be restored: its files are "
+                              f"incomplete or corrupt (truncated?), or its params do not fit the model of the "
+                              f"config: {e}") from e
     params = out.state["params"]
     missing = [jax.tree_util.keystr(k) for k, v in jax.tree_util.tree_leaves_with_path(params)
                if isinstance(v, jax.ShapeDtypeStruct)]

@@ -128,10 +128,20 @@ class Trainer:
         self.state_sharding = self._state_shardings(self.abstract_state)
         self._init = jax.jit(init, out_shardings=self.state_sharding)
         self.batch_shardings = jax.tree.map(lambda _: self.batch_sharding, abstract_batch)
-        self.step = jax.jit(lambda s, b: train_step(config, self.model, s, b),
-                            in_shardings=(self.state_sharding, self.batch_shardings),
-                            out_shardings=(self.state_sharding, parallel.replicated(mesh)),
-                            donate_argnums=(0,))
+        self._step = jax.jit(lambda s, b: train_step(config, self.model, s, b),
+                             in_shardings=(self.state_sharding, self.batch_shardings),
+                             out_shardings=(self.state_sharding, parallel.replicated(mesh)),
+                             donate_argnums=(0,))
+
+    def step(self, state, batch):
+        """(new_state, metrics); the input state is donated."""
+        with parallel.activation_mesh(self.mesh):  # read while tracing (first call)
+            return self._step(state, batch)
+
+    def lower(self, state, batch):
+        """The step lowered for abstract (ShapeDtypeStruct) state and batch, e.g. for memory analysis."""
+        with parallel.activation_mesh(self.mesh):
+            return self._step.lower(state, batch)
 
     def _state_shardings(self, abstract_state):
         min_bytes = self.config.train.fsdp_min_bytes

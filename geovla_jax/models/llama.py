@@ -13,7 +13,9 @@ import jax.numpy as jnp
 import flax.linen as nn
 import ml_collections
 
+from geovla_jax import parallel
 from geovla_jax.models.layer_stack import BlockStack
+from geovla_jax.models.rope import apply_rotary, rope_1d_angles
 
 
 class RMSNorm(nn.Module):
@@ -29,22 +31,6 @@ class RMSNorm(nn.Module):
         return (scale * x32).astype(self.dtype)
 
 
-def rotary_tables(length: int, head_dim: int, theta: float):
-    """cos, sin [S, head_dim] float32 for positions 0..S-1 (frequencies repeated for both halves)."""
-    inv_freq = 1.0 / (theta ** (jnp.arange(0, head_dim, 2, dtype=jnp.float32) / head_dim))
-    ang = jnp.arange(length, dtype=jnp.float32)[:, None] * inv_freq[None, :]
-    ang = jnp.concatenate([ang, ang], axis=-1)
-    return jnp.cos(ang), jnp.sin(ang)
-
-
-def apply_rotary(x, cos, sin):
-    """Rotate-half RoPE. x [B, S, H, hd]; cos/sin [S, hd]."""
-    x32 = x.astype(jnp.float32)
-    half = x.shape[-1] // 2
-    rot = jnp.concatenate([-x32[..., half:], x32[..., :half]], axis=-1)
-    return (x32 * cos[:, None] + rot * sin[:, None]).astype(x.dtype)
-
-
 class LlamaBlock(nn.Module):
     """x + attn(norm x); x + swiglu(norm x). x [B, S, D]; mask [B, 1, S, S] bool (True = may attend)."""
     width: int
@@ -55,7 +41,8 @@ class LlamaBlock(nn.Module):
     dtype: jnp.dtype
 
     @nn.compact
-    def __call__(self, x, mask, cos, sin):
+    def __call__(self, x, mask, angles):
+        x = parallel.constrain_activations(x)  # keep activations batch-sharded under FSDP
         b, s, d = x.shape
         hd = d // self.heads
         dense = lambda f, name: nn.Dense(f, use_bias=False, dtype=self.dtype, name=name)
@@ -64,7 +51,7 @@ class LlamaBlock(nn.Module):
         q = dense(self.heads * hd, "q_proj")(h).reshape(b, s, self.heads, hd)
         k = dense(self.kv_heads * hd, "k_proj")(h).reshape(b, s, self.kv_heads, hd)
         v = dense(self.kv_heads * hd, "v_proj")(h).reshape(b, s, self.kv_heads, hd)
-        q, k = apply_rotary(q, cos, sin), apply_rotary(k, cos, sin)
+        q, k = apply_rotary(q, angles), apply_rotary(k, angles)
         o = jax.nn.dot_product_attention(q, k, v, mask=mask)
         x = x + dense(d, "o_proj")(o.reshape(b, s, self.heads * hd))
 
@@ -107,8 +94,8 @@ class Llama(nn.Module):
         s = embeds.shape[1]
         causal = jnp.tril(jnp.ones((s, s), bool))
         mask = causal[None, None] & key_mask[:, None, None, :]
-        cos, sin = rotary_tables(s, self.cfg.width // self.cfg.heads, self.cfg.rope_theta)
-        h = self.norm(self.layers(embeds.astype(self.dtype), mask, cos, sin))
+        angles = rope_1d_angles(jnp.arange(s), self.cfg.width // self.cfg.heads, self.cfg.rope_theta)
+        h = self.norm(self.layers(embeds.astype(self.dtype), mask, angles))
         if self.is_initializing():
             self.logits(h)   # create lm_head (part of the checkpoint and of the 7.54 B count)
         return h

@@ -12,8 +12,8 @@ import jax.numpy as jnp
 
 
 def rotary_frequencies(num_pairs: int, base: float):
-    """Inverse wavelengths base^(-k/num_pairs), k = 0..num_pairs-1, [num_pairs]."""
-    return base ** (-jnp.arange(num_pairs, dtype=jnp.float32) / num_pairs)
+    """Inverse wavelengths 1 / base^(2k / 2·num_pairs), k = 0..num_pairs-1, [num_pairs] (HF Llama's formula)."""
+    return 1.0 / (base ** (jnp.arange(0, 2 * num_pairs, 2, dtype=jnp.float32) / (2 * num_pairs)))
 
 
 def rope_1d_angles(positions, head_dim: int, base: float = 10000.0):
@@ -46,9 +46,13 @@ def rope_3d_angles(positions, head_dim: int, base: float = 100.0, scale: float =
 
 
 def apply_rotary(x, angles):
-    """Rotate x [B, N, H, D] by angles [B, N, D/2] (broadcast over heads), half-split pairs."""
+    """Rotate x [B, N, H, D] by angles [B, N, D/2] or [N, D/2] (broadcast over heads), half-split pairs.
+
+    Computed in float32 and cast back, so bf16 activations keep full-precision rotations.
+    """
     half = x.shape[-1] // 2
-    cos = jnp.cos(angles)[..., None, :].astype(x.dtype)
-    sin = jnp.sin(angles)[..., None, :].astype(x.dtype)
-    x1, x2 = x[..., :half], x[..., half:]
-    return jnp.concatenate([x1 * cos - x2 * sin, x2 * cos + x1 * sin], axis=-1)
+    cos = jnp.cos(angles)[..., None, :]
+    sin = jnp.sin(angles)[..., None, :]
+    x32 = x.astype(jnp.float32)
+    x1, x2 = x32[..., :half], x32[..., half:]
+    return jnp.concatenate([x1 * cos - x2 * sin, x2 * cos + x1 * sin], axis=-1).astype(x.dtype)
