@@ -56,6 +56,30 @@ def make_data(config, seed: int):
     return pipeline.make_train_iterator(config, seed=seed), pipeline.load_or_compute_statistics(config)
 
 
+def make_eval_hook(config, stats):
+    """`hook(params, step) -> scalars` running the MJX suite of config.eval on the current params, or None.
+
+    Enabled by config.train.eval_every > 0; evaluates config.train.eval_episodes initial states per task
+    (config.eval sets the suite, batch, image size and horizon). Process 0 only.
+    """
+    import jax
+    if not config.train.eval_every or jax.process_index() != 0:
+        return None
+    from geovla_jax import evaluation
+    from geovla_jax.policy import GeoVLAPolicy
+
+    e = config.eval
+
+    def hook(params, step):
+        policy = GeoVLAPolicy(config, jax.device_get(params), stats, seed=step)
+        res = evaluation.evaluate(policy, e.suite, episodes_per_task=config.train.eval_episodes,
+                                  image_size=e.image_size or config.model.vlm.image_size,
+                                  batch_size=e.batch_size, max_steps=e.max_steps or None, progress=False)
+        return {"eval/success_rate": res["success_rate"], "eval/wall_s": res["wall_s"]}
+
+    return hook
+
+
 class StopSignal:
     """Turns SIGTERM/SIGINT into a flag checked at step boundaries (a save, then a clean exit)."""
 
@@ -111,6 +135,7 @@ def train(config, workdir: str, stop: StopSignal | None = None, progress: bool =
         for _ in range(start - 1):
             next(data)
     writer = _writer(workdir)
+    eval_hook = make_eval_hook(config, stats)
     peak_tflops = config.train.peak_tflops
     step_flops = flops.train_step_flops(config)
     bar = tqdm(total=config.train.steps, initial=start, disable=not progress or jax.process_index() != 0,
@@ -148,6 +173,12 @@ def train(config, workdir: str, stop: StopSignal | None = None, progress: bool =
                     "Check the data for NaN/inf, or lower config.train.lr.")
             if step % config.train.ckpt_every == 0:
                 ckpt.save(step, state, stats)
+            if eval_hook is not None and step % config.train.eval_every == 0:
+                scores = eval_hook(state.params, step)
+                bar.write(f"step {step}: " + ", ".join(f"{k} {v:.3f}" for k, v in scores.items()))
+                if writer is not None:
+                    for k, v in scores.items():
+                        writer.add_scalar(k, v, step)
             if stop is not None and stop.received:
                 logging.warning("%s received: saving step %d and exiting", stop.received, step)
                 break

@@ -189,6 +189,8 @@ def get_config(arg: str = "paper") -> ml_collections.ConfigDict:
     t.mesh = ml_collections.ConfigDict(dict(data=1, fsdp=-1))   # -1 = all remaining devices
     t.fsdp_min_bytes = 4 * 2**20      # params >= 4 MiB are sharded along their largest divisible dim
     t.max_nonfinite = 10              # consecutive non-finite steps before training stops
+    t.eval_every = 0                  # steps between in-training MJX evaluations (0 = off)
+    t.eval_episodes = 2               # initial states per task in each in-training evaluation
     t.peak_tflops = 0.0               # per-device bf16 peak for the logged MFU (989 for H100/H200); 0 = off
 
     # ---- evaluation (eval.py defaults; flags override) ----

@@ -19,7 +19,9 @@ STEPS = 12
 def _cmd(workdir, steps=STEPS):
     return [sys.executable, os.path.join(ROOT, "train.py"), "--config=configs/libero.py:tiny",
             f"--workdir={workdir}", f"--config.train.steps={steps}", "--config.train.ckpt_every=1",
-            "--config.train.log_every=1", "--config.train.max_to_keep=2"]
+            "--config.train.log_every=1", "--config.train.max_to_keep=2",
+            # a slimmer tiny model (same code paths): six processes start and compile it
+            "--config.model.vlm.llm.depth=1", "--config.model.pen.self_layers=1", "--config.model.dit.depth=1"]
 
 
 @pytest.fixture(scope="module")

@@ -40,6 +40,12 @@ def main():
     config = libero.get_config("tiny")
     config.model.vlm.llm.vocab_size = 16384      # embedding = 16384 x 64 x 4 B = 4 MiB: sharded by the rule
     config.train.global_batch = 8
+    # Fewer layers than `tiny` (every code path kept): these steps compile five times across processes.
+    config.model.vlm.dino.depth = config.model.vlm.siglip.depth = 2
+    config.model.vlm.llm.depth = 1
+    config.model.pen.cross_layers = config.model.pen.self_layers = 1
+    config.model.dit.depth = 1
+    config.diffusion.repeated_steps = 2
     rows = config.train.global_batch // jax.process_count()
     lo = jax.process_index() * rows
     local = lambda step: {k: v[lo:lo + rows] for k, v in synthetic_batch(config, config.train.global_batch,
