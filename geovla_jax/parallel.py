@@ -9,6 +9,7 @@ reduce-scatters gradients, which is FSDP/ZeRO-3 expressed as shardings on a plai
 from __future__ import annotations
 
 import contextlib
+import itertools
 import logging
 import os
 
@@ -40,6 +41,26 @@ def initialize_distributed() -> None:
         jax.distributed.initialize()
     logging.info("process %d of %d, %d local / %d global devices", jax.process_index(), jax.process_count(),
                  jax.local_device_count(), jax.device_count())
+
+
+_BARRIER_IDS = itertools.count()
+
+
+def barrier(name: str, timeout_s: float = 3600.0) -> None:
+    """Block until every process reaches this point; a no-op in a single process.
+
+    Why not a device collective: CPU (gloo) collectives give up when a peer is 30 s late, and
+    processes that compile the same step on a loaded host finish minutes apart. The coordination
+    service's barrier waits as long as we allow, so callers meet here after compiling and before
+    the first collective runs.
+    """
+    if jax.process_count() == 1:
+        return
+    from jax._src import distributed  # the client of jax.distributed.initialize(); no public handle
+    client = distributed.global_state.client
+    if client is None:
+        raise RuntimeError("parallel.barrier: several processes but jax.distributed is not initialized")
+    client.wait_at_barrier(f"geovla/{name}/{next(_BARRIER_IDS)}", int(timeout_s * 1000))
 
 
 def make_mesh(mesh_config, devices=None) -> Mesh:

@@ -132,11 +132,27 @@ class Trainer:
                              in_shardings=(self.state_sharding, self.batch_shardings),
                              out_shardings=(self.state_sharding, parallel.replicated(mesh)),
                              donate_argnums=(0,))
+        self._executables = {}
+
+    def _executable(self, name, jitted, *args):
+        """Compile `jitted` for these arguments once, then wait for the other processes.
+
+        Compiling ahead of the first call and meeting at a barrier keeps a slow compile on one
+        host from tripping the collectives' timeout on the others (see `parallel.barrier`).
+        """
+        leaves, treedef = jax.tree_util.tree_flatten(args)
+        # What jit would key its cache on: a restored state may differ from a fresh one in weak types.
+        key = (name, treedef, tuple((x.shape, x.dtype, getattr(x, "weak_type", False), getattr(x, "sharding", None))
+                           for x in leaves))
+        if key not in self._executables:
+            with parallel.activation_mesh(self.mesh):  # read while tracing
+                self._executables[key] = jitted.lower(*args).compile()
+            parallel.barrier(f"compiled {name}")
+        return self._executables[key]
 
     def step(self, state, batch):
         """(new_state, metrics); the input state is donated."""
-        with parallel.activation_mesh(self.mesh):  # read while tracing (first call)
-            return self._step(state, batch)
+        return self._executable("train_step", self._step, state, batch)(state, batch)
 
     def lower(self, state, batch):
         """The step lowered for abstract (ShapeDtypeStruct) state and batch, e.g. for memory analysis."""
@@ -153,7 +169,8 @@ class Trainer:
             rng=rep, nonfinite_steps=rep, nonfinite_total=rep)
 
     def init_state(self, seed: int) -> TrainState:
-        return self._init(jax.random.PRNGKey(seed))
+        rng = jax.random.PRNGKey(seed)
+        return self._executable("init", self._init, rng)(rng)
 
     def global_batch(self, local_batch):
         """Host-local numpy rows of this process -> global jax arrays sharded over the batch axes."""

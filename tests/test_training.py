@@ -72,10 +72,13 @@ def test_parameters_of_at_least_4_mib_are_sharded_and_small_ones_replicated(one_
 
 
 def test_two_processes_of_two_devices_match_one_process_of_four(one_process_runs, tmp_path):
+    """Process 1 starts 35 s late: past the CPU collectives' 30 s patience, so the Trainer's
+    compile-then-barrier is what keeps the first all-gather from failing (as it did in CI)."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    procs = [_run(tmp_path, "0:1,4", 2, process_id=i, num_processes=2, port=port) for i in range(2)]
+    procs = [_run(tmp_path, "0:1,4", 2, process_id=i, num_processes=2, port=port, stagger_s=35)
+             for i in range(2)]
     _wait(*procs)
     multi, meta = _load(str(tmp_path / "run0"))
     single, _ = _load(str(one_process_runs / "run2"))

@@ -2,7 +2,7 @@
 
 Fake CPU devices must be configured before JAX starts, hence a separate process:
   XLA_FLAGS=--xla_force_host_platform_device_count=8 python tests/workers/sharded_steps.py \
-      --out=DIR --runs="8:2,4 1:1,1" [--process_id=0 --num_processes=2 --port=P]
+      --out=DIR --runs="8:2,4 1:1,1" [--process_id=0 --num_processes=2 --port=P --stagger_s=S]
 Each run "N:data,fsdp" uses the first N devices on a data x fsdp mesh and writes DIR/run<i>.npz.
 Every process feeds its own rows of the same global batch, so runs on different meshes or process
 counts see identical data and must produce identical results.
@@ -12,6 +12,7 @@ import argparse
 import json
 import os
 import sys
+import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
@@ -24,6 +25,7 @@ def main():
     ap.add_argument("--process_id", type=int, default=0)
     ap.add_argument("--num_processes", type=int, default=1)
     ap.add_argument("--port", type=int, default=0)
+    ap.add_argument("--stagger_s", type=float, default=0.0, help="process i starts each run i*stagger_s late")
     args = ap.parse_args()
 
     import jax
@@ -56,6 +58,7 @@ def main():
         config.train.mesh.data, config.train.mesh.fsdp = (int(v) for v in mesh_shape.split(","))
         devices = jax.devices()[:int(n)] if int(n) else jax.devices()
         mesh = parallel.make_mesh(config.train.mesh, devices)
+        time.sleep(args.stagger_s * jax.process_index())  # a host that compiles late (CPU collectives wait 30 s)
         trainer = Trainer(config, mesh, local(0))
         state = trainer.init_state(seed=0)
         losses = []
@@ -63,6 +66,7 @@ def main():
             state, metrics = trainer.step(state, trainer.global_batch(local(step)))
             losses.append(float(metrics["loss"]))
         leaves = jax.tree_util.tree_flatten_with_path(state.params)[0]
+        parallel.barrier(f"gather run {i}")  # the gather compiles too; meet before its collective
         gathered = multihost_utils.process_allgather(state.params, tiled=True)
         flat = {name(p): np.asarray(v) for p, v in jax.tree_util.tree_flatten_with_path(gathered)[0]}
         if jax.process_index() == 0:
