@@ -5,6 +5,7 @@ BENCHMARKS.md carries its machine, date and versions.
 """
 
 import datetime
+import math
 import os
 import sys
 import time
@@ -60,6 +61,43 @@ def measured_matmul_tflops(n=8192, chain=20):
 
     sec = time_fn(run, a, b, warmup=2, iters=5)
     return 2 * n ** 3 * chain / sec / 1e12
+
+
+def random_tree(abstract, seed: int = 0, scale: float = 0.02, dtype=None, zeros: bool = False, shardings=None):
+    """Arrays shaped like a tree of ShapeDtypeStructs: floats spread over [-scale, scale] (or zeros), ints 0.
+
+    Why: jitting a 7B model's own init compiles the whole model's init program (about 80 s on an
+    H100 before the first number); a program of plain random fills compiles in seconds, and timings
+    do not depend on the weights' values.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    leaves, treedef = jax.tree.flatten(abstract)
+
+    def make():
+        out = []
+        for i, leaf in enumerate(leaves):
+            floating = jnp.issubdtype(leaf.dtype, jnp.floating)
+            dt = jnp.dtype(dtype) if dtype is not None and floating else leaf.dtype
+            if zeros or not floating:
+                out.append(jnp.zeros(leaf.shape, dt))
+            else:
+                # a cheap hash-like pattern, not threefry: hundreds of RNG calls compile slowly
+                n = jax.lax.iota(jnp.float32, math.prod(leaf.shape)).reshape(leaf.shape)
+                out.append((scale * jnp.sin(n * 12.9898 + (seed * 7919 + i) * 78.233)).astype(dt))
+        return jax.tree.unflatten(treedef, out)
+
+    return jax.jit(make, out_shardings=shardings)()
+
+
+def random_train_state(trainer, seed: int = 0):
+    """A TrainState for timing: random params, zero optimizer moments and counters, on the state shardings."""
+    abstract, shardings = trainer.abstract_state, trainer.state_sharding
+    params = random_tree(abstract.params, seed, shardings=shardings.params)
+    rest = {k: random_tree(getattr(abstract, k), zeros=True, shardings=getattr(shardings, k))
+            for k in ("step", "opt_state", "rng", "nonfinite_steps", "nonfinite_total")}
+    return abstract.replace(params=params, **rest)
 
 
 def peak_memory_gib():

@@ -58,8 +58,8 @@ def main():
     example = {k: jnp.asarray(v) for k, v in synthetic_batch(config, 1).items()}
     dtype = jnp.dtype(args.param_dtype)
     t0 = time.perf_counter()
-    params = jax.jit(lambda r: jax.tree.map(lambda x: x.astype(dtype), init_params(model, config, r, example)))(
-        jax.random.PRNGKey(0))
+    abstract = jax.eval_shape(lambda r: init_params(model, config, r, example), jax.random.PRNGKey(0))
+    params = common.random_tree(abstract, seed=0, dtype=dtype)   # one small fill per shape, not the init
     jax.block_until_ready(params)
     n_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(params))
     print(f"variant={args.variant} params={n_params / 1e9:.3f}B param_dtype={args.param_dtype} "
@@ -73,6 +73,7 @@ def main():
         t0 = time.perf_counter()
         jax.block_until_ready(policy._act(params, inputs, key))
         compile_s = time.perf_counter() - t0
+        print(f"batch={b}: first call (compile) {compile_s:.1f}s", flush=True)
         device_s = common.time_fn(policy._act, params, inputs, key, warmup=3, iters=args.iters)
         t0 = time.perf_counter()
         n = max(3, args.iters // 4)

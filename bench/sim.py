@@ -96,14 +96,16 @@ def main():
     args = p.parse_args()
     env = sim_env.make_env(args.suite, image_size=args.image_size)
     device = jax.devices()[0]
-    rows = [bench_batch(env, int(n), args.steps) for n in args.batch_sizes.split(",")]
-    cpu = bench_cpu_mujoco(env)
     print(f"device: {device.device_kind} ({device.platform}); scene: {env.core.model.ngeom} geoms, "
           f"nv={env.core.model.nv}; image {args.image_size}px; {env.core.substeps} substeps per control step")
-    print(f"{'batch':>6} {'env steps/s':>12} {'frames/s (render)':>18} {'physics steps/s':>16}")
-    for r in rows:
+    print(f"{'batch':>6} {'env steps/s':>12} {'frames/s (render)':>18} {'physics steps/s':>16}", flush=True)
+    rows = []
+    for n in args.batch_sizes.split(","):     # each row printed when measured: a time limit keeps the rest
+        r = bench_batch(env, int(n), args.steps)
+        rows.append(r)
         print(f"{r['batch']:>6} {r['steps_per_s']:>12.1f} {r['frames_per_s_with_render']:>18.1f} "
-              f"{r['physics_substeps_per_s']:>16.1f}")
+              f"{r['physics_substeps_per_s']:>16.1f}", flush=True)
+    cpu = bench_cpu_mujoco(env)
     print(f"CPU MuJoCo (1 thread, same scene): {cpu['cpu_mujoco_physics_steps_per_s']:.0f} physics steps/s = "
           f"{cpu['cpu_mujoco_control_steps_per_s']:.0f} control steps/s")
     if args.out:

@@ -47,13 +47,17 @@ def main():
     batches = [synthetic_batch(config, args.batch, seed=i) for i in range(2)]
     trainer = Trainer(config, mesh, batches[0])
     n_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(trainer.abstract_state.params))
-    state = trainer.init_state(0)
-    device_batches = [trainer.global_batch(b) for b in batches]
     import time
+    t0 = time.perf_counter()
+    state = common.random_train_state(trainer)   # not trainer.init_state: that compiles the whole init
+    jax.block_until_ready(state)
+    print(f"random state ({n_params / 1e9:.3f}B params) in {time.perf_counter() - t0:.1f}s", flush=True)
+    device_batches = [trainer.global_batch(b) for b in batches]
     t0 = time.perf_counter()
     state, metrics = trainer.step(state, device_batches[0])
     jax.block_until_ready(metrics)
     compile_s = time.perf_counter() - t0
+    print(f"first step (compile) {compile_s:.1f}s", flush=True)
     for i in range(2):  # warm-up
         state, metrics = trainer.step(state, device_batches[i % 2])
     jax.block_until_ready(metrics)

@@ -145,7 +145,7 @@ def get_config(arg: str = "paper") -> ml_collections.ConfigDict:
 
     # ---- data ----
     data = c.data = ml_collections.ConfigDict()
-    data.source = "synthetic" if tiny else "rlds"   # rlds | synthetic
+    data.source = "synthetic" if tiny else "rlds"   # rlds | synthetic | in_memory (train(data=...))
     data.data_dir = ""                # TFDS data dir holding the datasets
     data.datasets = (("libero_spatial", 1.0),) if not tiny else (("demo", 1.0),)  # (name, weight)
     data.shuffle_buffer = 10_000      # frames
@@ -169,7 +169,7 @@ def get_config(arg: str = "paper") -> ml_collections.ConfigDict:
     data.depth_scale = 1.0            # stored depth x this = metres (e.g. 0.001 for millimetres)
     data.gripper_close_is_max = True  # raw gripper: larger value = close (LIBERO/generated: +1 close, -1 open)
     data.stats_dir = ""               # where statistics JSON is cached; "" = beside the dataset
-    data.points_in_pipeline = True    # point maps in tf.data (else pipeline.points_on_device on the batch)
+    data.points_in_pipeline = True    # point maps in tf.data (else raw depth fields; the train step back-projects)
     data.prompt_template = ("{instruction}" if tiny else   # tiny: 32 byte tokens cannot hold OpenVLA's prompt
                             "In: What action should the robot take to {instruction}?\nOut:")  # OpenVLA prompt
     data.num_parallel_calls = -1      # tf.data map parallelism (-1 = AUTOTUNE)

@@ -13,6 +13,10 @@ Model batch (B = batch, H = W = vlm image size, P = point map size, L = text len
   actions        float32 [B, T, 7]      normalised action chunk in [-1, 1]   (training only)
   action_mask    bool    [B, T]         False on steps padded past the episode end (training only)
   state          float32 [B, S]         optional proprio/gripper/target state (config model.state_dim)
+
+Raw form (`data.points_in_pipeline = False`, `data.in_memory`): instead of points/point_valid the batch
+carries depth float32 [B, H', W'] (metres), intrinsics [B, 3, 3], extrinsics [B, 4, 4] (camera to base),
+ee_pos [B, 3] and ee_rot [B, 3, 3]; `training.model_batch` back-projects them inside the jitted step.
 """
 
 from __future__ import annotations

@@ -111,3 +111,25 @@ def intrinsics_from_fov(width: int, height: int, fovy_deg: float):
     """Pinhole K [3,3] for a vertical field of view (MuJoCo cameras are specified this way)."""
     f = 0.5 * height / jnp.tan(jnp.deg2rad(fovy_deg) / 2)
     return jnp.array([[f, 0.0, (width - 1) / 2], [0.0, f, (height - 1) / 2], [0.0, 0.0, 1.0]], jnp.float32)
+
+
+def rotation_matrix(angles, fmt: str):
+    """[..., 3] euler (roll, pitch, yaw; R = Rz Ry Rx) or axis-angle -> [..., 3, 3] (base <- ee), jnp."""
+    angles = jnp.asarray(angles, jnp.float32)
+    if fmt == "euler_xyz":
+        c, s = jnp.cos(angles), jnp.sin(angles)
+        cr, cp, cy = c[..., 0], c[..., 1], c[..., 2]
+        sr, sp, sy = s[..., 0], s[..., 1], s[..., 2]
+        rows = [[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+                [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+                [-sp, cp * sr, cp * cr]]
+        return jnp.stack([jnp.stack(r, -1) for r in rows], -2)
+    if fmt == "axis_angle":
+        theta = jnp.linalg.norm(angles, axis=-1, keepdims=True)
+        x, y, z = jnp.moveaxis(angles / jnp.maximum(theta, 1e-12), -1, 0)
+        zero = jnp.zeros_like(x)
+        k = jnp.stack([jnp.stack([zero, -z, y], -1), jnp.stack([z, zero, -x], -1),
+                       jnp.stack([-y, x, zero], -1)], -2)
+        th = theta[..., None]
+        return jnp.eye(3) + jnp.sin(th) * k + (1 - jnp.cos(th)) * (k @ k)
+    raise ValueError(f"ee_rot_format must be 'euler_xyz' or 'axis_angle', got {fmt!r}")

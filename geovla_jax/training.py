@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import optax
 
 from geovla_jax import parallel
+from geovla_jax.data import point_maps
 from geovla_jax.models.geovla import GeoVLA, compute_loss, init_params
 
 
@@ -65,9 +66,20 @@ def make_optimizer(config, params):
     return optax.multi_transform({"train": adamw, "frozen": optax.set_to_zero()}, labels)
 
 
+def model_batch(config, batch):
+    """The batch the model reads: raw depth fields become point maps here, inside the jitted step.
+
+    Sources that skip the point map on the host (`data.points_in_pipeline = False`, in-memory episodes)
+    send depth/intrinsics/extrinsics/ee_pos/ee_rot; the accelerator back-projects them in the step.
+    """
+    if any(k in batch for k in point_maps.RAW_KEYS):
+        return point_maps.points_on_device(batch, config)
+    return batch
+
+
 def create_train_state(config, model: GeoVLA, batch, rng) -> TrainState:
     rng_init, rng_state = jax.random.split(rng)
-    params = init_params(model, config, rng_init, batch)
+    params = init_params(model, config, rng_init, model_batch(config, batch))
     opt_state = make_optimizer(config, params).init(params)
     zero = jnp.zeros((), jnp.int32)
     return TrainState(step=zero, params=params, opt_state=opt_state, rng=rng_state,
@@ -88,7 +100,7 @@ def train_step(config, model: GeoVLA, state: TrainState, batch):
     def loss_fn(params):
         if mask is not None:  # no backward pass into frozen parts: their gradients are zeros XLA folds away
             params = jax.tree.map(lambda x, m: x if m else jax.lax.stop_gradient(x), params, mask)
-        return compute_loss(model, params, batch, step_rng, config)
+        return compute_loss(model, params, model_batch(config, batch), step_rng, config)
 
     (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
     optimizer = make_optimizer(config, state.params)

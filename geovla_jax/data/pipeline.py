@@ -62,6 +62,26 @@ def _stats_path(source, config) -> str:
     return os.path.join(os.fspath(source.builder.data_dir), STATS_FILE)
 
 
+def statistics_from_columns(actions, states, *, num_episodes: int, name: str, config) -> dict:
+    """Statistics JSON of one dataset from all its actions [N, A] (and model states [N, S] or None)."""
+    actions = np.asarray(actions)
+    if not len(actions):
+        raise ValueError(f"dataset {name!r}: no steps to compute statistics from")
+    if not np.isfinite(actions).all():
+        bad = np.argwhere(~np.isfinite(actions))[0]
+        raise ValueError(f"dataset {name!r}: non-finite action at step {bad[0]}, dim {bad[1]}")
+    out = {"action": normalization.summarize(actions),
+           "gripper": normalization.gripper_values(actions[:, -1], config.data.gripper_close_is_max),
+           "num_frames": int(len(actions)), "num_episodes": int(num_episodes), "key": _stats_key(config)}
+    if states is not None:
+        states = np.asarray(states)
+        if not np.isfinite(states).all():
+            bad = np.argwhere(~np.isfinite(states))[0]
+            raise ValueError(f"dataset {name!r}: non-finite model state at step {bad[0]}, dim {bad[1]}")
+        out["state"] = normalization.summarize(states)
+    return out
+
+
 def compute_statistics(source, config) -> dict:
     """One pass over a dataset's actions (and model state): q01/q99/mean/std/min/max per dimension."""
     roles = ["action"] + sorted(r for r in source.fields if r.startswith("model_state"))
@@ -71,22 +91,9 @@ def compute_statistics(source, config) -> dict:
         actions.append(cols["action"])
         if len(roles) > 1:
             states.append(np.concatenate([cols[r].reshape(len(cols["action"]), -1) for r in roles[1:]], -1))
-    if not actions or not sum(len(a) for a in actions):
-        raise ValueError(f"dataset {source.name!r}: no steps to compute statistics from")
-    actions = np.concatenate(actions)
-    if not np.isfinite(actions).all():
-        bad = np.argwhere(~np.isfinite(actions))[0]
-        raise ValueError(f"dataset {source.name!r}: non-finite action at step {bad[0]}, dim {bad[1]}")
-    out = {"action": normalization.summarize(actions),
-           "gripper": normalization.gripper_values(actions[:, -1], config.data.gripper_close_is_max),
-           "num_frames": int(len(actions)), "num_episodes": episodes, "key": _stats_key(config)}
-    if states:
-        states = np.concatenate(states)
-        if not np.isfinite(states).all():
-            bad = np.argwhere(~np.isfinite(states))[0]
-            raise ValueError(f"dataset {source.name!r}: non-finite model state at step {bad[0]}, dim {bad[1]}")
-        out["state"] = normalization.summarize(states)
-    return out
+    actions = np.concatenate(actions) if actions else np.zeros((0, config.model.action_dim), np.float32)
+    return statistics_from_columns(actions, np.concatenate(states) if states else None, num_episodes=episodes,
+                                   name=source.name, config=config)
 
 
 def _write_json(path, value):
@@ -206,7 +213,9 @@ def make_train_iterator(config, *, seed, process_index=None, process_count=None,
 
         return synthetic.synthetic_batches(config, local_batch, seed=seed * 1009 + process_index)
     if config.data.source != "rlds":
-        raise ValueError(f"config.data.source must be 'rlds' or 'synthetic', got {config.data.source!r}")
+        raise ValueError(f"config.data.source must be 'rlds' or 'synthetic', got {config.data.source!r}"
+                         + (" ('in_memory' batches are passed to train.train(data=...), see data/in_memory.py)"
+                            if config.data.source == "in_memory" else ""))
     from geovla_jax.data import rlds
 
     names, _ = _datasets(config)

@@ -39,40 +39,51 @@ def episodes_from_rollout(env, out, task_ids, init_ids):
         }
 
 
-def generate(suite: str, episodes_per_task: int, out_dir: str, *, name: str | None = None,
-             image_size: int = 224, batch: int = 8, seed: int = 0, task_ids=None, image_encoding: str = "jpeg",
-             variation=None, progress: bool = True) -> dict:
-    """Roll out the expert on every (task, episode) and write the successes; returns counts and the path."""
-    env = sim_env.make_env(suite, image_size=image_size)
+def expert_episodes(suite: str, episodes_per_task: int, *, image_size: int = 224, batch: int = 8, seed: int = 0,
+                    task_ids=None, variation=None, progress: bool = True, counts: dict | None = None, env=None):
+    """Roll out the expert on every (task, episode) in batches; yields the successful episodes as dicts.
+
+    `counts` (optional) is updated with how many were attempted and kept. The dicts are what
+    `rlds_writer.write_rlds_dataset` and `data.in_memory.EpisodeSource` read.
+    """
+    env = env or sim_env.make_env(suite, image_size=image_size)
     tasks = range(len(env.tasks)) if task_ids is None else task_ids
     pairs = [(t, k % suites.NUM_INITS) for t in tasks for k in range(episodes_per_task)]
     if not pairs:
         raise ValueError("generate: nothing to do (no tasks or episodes_per_task=0)")
-    counts = {"attempted": 0, "written": 0}
+    counts = {} if counts is None else counts
+    counts.setdefault("attempted", 0)
+    counts.setdefault("written", 0)
     bar = tqdm(total=len(pairs), desc=f"{suite} episodes", unit="ep", disable=not progress)
     key = jax.random.PRNGKey(seed)
+    for b, start in enumerate(range(0, len(pairs), batch)):
+        chunk = pairs[start:start + batch]
+        t_ids = np.array([p[0] for p in chunk])
+        i_ids = np.array([p[1] for p in chunk])
+        pad = batch - len(chunk)            # keep one batch shape (one compile)
+        t_run, i_run = np.pad(t_ids, (0, pad), mode="edge"), np.pad(i_ids, (0, pad), mode="edge")
+        out = expert.run(env, t_run, i_run, jax.random.fold_in(key, b), observe=True, variation=variation)
+        out["success"] = out["success"][:len(chunk)]
+        counts["attempted"] += len(chunk)
+        for episode in episodes_from_rollout(env, out, t_ids, i_ids):
+            counts["written"] += 1
+            yield episode
+        bar.update(len(chunk))
+        bar.set_postfix(success=f"{counts['written']}/{counts['attempted']}")
+    bar.close()
 
-    def stream():
-        for b, start in enumerate(range(0, len(pairs), batch)):
-            chunk = pairs[start:start + batch]
-            t_ids = np.array([p[0] for p in chunk])
-            i_ids = np.array([p[1] for p in chunk])
-            pad = batch - len(chunk)            # keep one batch shape (one compile)
-            t_run, i_run = np.pad(t_ids, (0, pad), mode="edge"), np.pad(i_ids, (0, pad), mode="edge")
-            out = expert.run(env, t_run, i_run, jax.random.fold_in(key, b), observe=True, variation=variation)
-            out["success"] = out["success"][:len(chunk)]
-            counts["attempted"] += len(chunk)
-            for episode in episodes_from_rollout(env, out, t_ids, i_ids):
-                counts["written"] += 1
-                yield episode
-            bar.update(len(chunk))
-            bar.set_postfix(success=f"{counts['written']}/{counts['attempted']}")
 
+def generate(suite: str, episodes_per_task: int, out_dir: str, *, name: str | None = None,
+             image_size: int = 224, batch: int = 8, seed: int = 0, task_ids=None, image_encoding: str = "jpeg",
+             variation=None, progress: bool = True) -> dict:
+    """Roll out the expert on every (task, episode) and write the successes; returns counts and the path."""
+    counts = {"attempted": 0, "written": 0}
+    stream = expert_episodes(suite, episodes_per_task, image_size=image_size, batch=batch, seed=seed,
+                             task_ids=task_ids, variation=variation, progress=progress, counts=counts)
     path = rlds_writer.write_rlds_dataset(
-        stream(), data_dir=out_dir, name=name or suite, image_shape=(image_size, image_size, 3),
+        stream, data_dir=out_dir, name=name or suite, image_shape=(image_size, image_size, 3),
         depth_shape=(image_size, image_size), image_encoding=image_encoding,
         description=f"scripted-expert demonstrations of the MJX {suite} suite (successful episodes only)")
-    bar.close()
     return dict(counts, path=path)
 
 
