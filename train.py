@@ -75,7 +75,7 @@ def make_eval_hook(config, stats):
         res = evaluation.evaluate(policy, e.suite, episodes_per_task=config.train.eval_episodes,
                                   image_size=e.image_size or config.model.vlm.image_size,
                                   batch_size=e.batch_size, max_steps=e.max_steps or None, progress=False)
-        return {"eval/success_rate": res["success_rate"], "eval/wall_s": res["wall_s"]}
+        return {"eval/success_rate": res["success_rate"], "eval/episodes": res["episodes"], "eval/wall_s": res["wall_s"]}
 
     return hook
 
@@ -173,12 +173,21 @@ def train(config, workdir: str, stop: StopSignal | None = None, progress: bool =
                     "Check the data for NaN/inf, or lower config.train.lr.")
             if step % config.train.ckpt_every == 0:
                 ckpt.save(step, state, stats)
-            if eval_hook is not None and step % config.train.eval_every == 0:
-                scores = eval_hook(state.params, step)
-                bar.write(f"step {step}: " + ", ".join(f"{k} {v:.3f}" for k, v in scores.items()))
-                if writer is not None:
-                    for k, v in scores.items():
-                        writer.add_scalar(k, v, step)
+            if config.train.eval_every and step % config.train.eval_every == 0:
+                params = state.params
+                if jax.process_count() > 1:   # every process takes part in gathering what process 0 evaluates
+                    from jax.experimental import multihost_utils
+                    parallel.barrier(f"gather for eval {step}")
+                    params = multihost_utils.process_allgather(params, tiled=True)
+                if eval_hook is not None:   # process 0 only
+                    scores = eval_hook(params, step)
+                    bar.write(f"step {step}: " + ", ".join(f"{k} {v:.3f}" for k, v in scores.items()))
+                    if writer is not None:
+                        for k, v in scores.items():
+                            writer.add_scalar(k, v, step)
+                    with open(os.path.join(workdir, "metrics.jsonl"), "a") as f:
+                        f.write(json.dumps(dict(scores, step=step)) + "\n")
+                parallel.barrier(f"eval {step}")  # the others wait here, not inside a timed-out collective
             if stop is not None and stop.received:
                 logging.warning("%s received: saving step %d and exiting", stop.received, step)
                 break

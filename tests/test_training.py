@@ -116,6 +116,19 @@ def test_stopping_and_resuming_gives_identical_params(tmp_path):
     assert "5" in os.listdir(tmp_path / "b" / "checkpoints")
 
 
+def test_in_training_evaluation_runs_the_suite_and_logs_its_success(tmp_path):
+    import train
+    config = _tiny(2)
+    config.train.eval_every, config.train.eval_episodes = 2, 1
+    config.eval.max_steps, config.eval.batch_size = 2, 10
+    train.train(config, str(tmp_path), progress=False)
+    with open(tmp_path / "metrics.jsonl") as f:
+        lines = [json.loads(line) for line in f]
+    evals = [line for line in lines if "eval/success_rate" in line]
+    assert [e["step"] for e in evals] == [2]
+    assert evals[0]["eval/episodes"] == 10 and 0.0 <= evals[0]["eval/success_rate"] <= 1.0   # 10 tasks x 1
+
+
 def test_paper_config_fails_fast_naming_the_fields_to_set(tmp_path):
     import train
     from configs import libero
