@@ -44,11 +44,12 @@ VARIANTS = {
     "pe_1d": ("position: learned 1D", {"model.pen.pos_encoding": "learned1d"}),
     "moe_none": ("action expert: no MoE", {"model.dit.routing": "none"}),
     "moe_dynamic": ("action expert: dynamic routing", {"model.dit.routing": "dynamic"}),
+    "random": ("uniform random actions (no training)", {}),   # the floor every policy must clear
 }
 # Table 4's groups; the full model closes each group as the paper's shaded row.
 GROUPS = (("(a) point encoder", ("mlp", "pointnet", "full")), ("(b) anchor token", ("anchor_max", "anchor_mean", "full")),
           ("(c) position encoding", ("pe_1d", "full")), ("(d) action expert", ("moe_none", "moe_dynamic", "full")),
-          ("2D vs 3D", ("2d", "full")))
+          ("2D vs 3D", ("2d", "full")), ("reference", ("random",)))
 ROBUSTNESS = ("height", "scale", "camera", "support")
 
 
@@ -166,9 +167,11 @@ def run_one(args, variant: str, seed: int, source, log) -> dict:
         "eval_s": {}}
     done = {"trained_steps": 0, "evaluations": 0}
     config = make_config(args, variant, seed)
-    ckpt = checkpoints.Checkpointer(workdir, config)
-    start = ckpt.latest_step() or 0
-    ckpt.close()
+    start = config.train.steps
+    if variant != "random":
+        ckpt = checkpoints.Checkpointer(workdir, config)
+        start = ckpt.latest_step() or 0
+        ckpt.close()
     if start < config.train.steps:
         log(f"[{variant} seed {seed}] training steps {start}..{config.train.steps}")
         t0 = time.time()
@@ -189,7 +192,8 @@ def run_one(args, variant: str, seed: int, source, log) -> dict:
     missing = [w for w in wanted if not os.path.exists(os.path.join(workdir, "eval", f"{w[0]}.json"))]
     if not missing:
         return done
-    policy = GeoVLAPolicy.load(workdir, seed=seed)
+    policy = (evaluation.RandomPolicy(chunk=config.model.chunk, seed=seed) if variant == "random" else
+              GeoVLAPolicy.load(workdir, seed=seed))
     env = sim_env.make_env(args.suite, image_size=args.image_size)
     for name, variation, task_ids in missing:
         t0 = time.time()

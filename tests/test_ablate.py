@@ -9,7 +9,7 @@ import pytest
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "bench"))
 import ablate  # noqa: E402
 
-ARGS = ["--base=tiny", "--suite=libero_object", "--tasks=0", "--variants=full,2d", "--seeds=0", "--steps=3",
+ARGS = ["--base=tiny", "--suite=libero_object", "--tasks=0", "--variants=full,2d,random", "--seeds=0", "--steps=3",
         "--batch=4", "--ckpt_every=2", "--train_episodes=2", "--gen_batch=2", "--eval_episodes=2",
         "--eval_batch=2", "--max_steps=8", "--robustness", "--robustness_variants=full", "--kinds=camera,support",
         "--no_progress",
@@ -36,8 +36,9 @@ def study(tmp_path_factory):
 
 def test_every_unit_runs_once_and_the_tables_pool_the_evaluation_files(study):
     root, first = study
-    # full: base + camera 15/30/45 + support removed; 2d: base only.
-    assert first == {"trained_steps": 6, "evaluations": 6}
+    # full: base + camera 15/30/45 + support removed; 2d: base only; random: base only, no training.
+    assert first == {"trained_steps": 6, "evaluations": 7}
+    assert not os.path.exists(os.path.join(root, "runs", "random", "seed0", "checkpoints"))
     evals = sorted(os.listdir(os.path.join(root, "runs", "full", "seed0", "eval")))
     assert evals == ["base.json", "camera_15.json", "camera_30.json", "camera_45.json", "support_removed.json"]
     base = json.load(open(os.path.join(root, "runs", "2d", "seed0", "eval", "base.json")))
@@ -46,6 +47,7 @@ def test_every_unit_runs_once_and_the_tables_pool_the_evaluation_files(study):
     row = next(line for line in table.splitlines() if line.startswith("| 2D vs 3D | 2D baseline"))
     lo, hi = ablate.wilson(base["successes"], 2)
     assert f"{100 * base['successes'] / 2:.1f} [{100 * lo:.1f}, {100 * hi:.1f}] | 2 |" in row
+    assert any(line.startswith("| reference | uniform random actions") for line in table.splitlines())
     robust = open(os.path.join(root, "robustness.md")).read()
     assert "### camera on libero_object" in robust and "### support on libero_object" in robust
     assert "### height" not in robust       # not asked for
