@@ -8,15 +8,12 @@ import pytest
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "bench"))
 import ablate  # noqa: E402
+from tiny_slim import OVERRIDES  # noqa: E402
 
 ARGS = ["--base=tiny", "--suite=libero_object", "--tasks=0", "--variants=full,2d,random", "--seeds=0", "--steps=3",
         "--batch=4", "--ckpt_every=2", "--train_episodes=2", "--gen_batch=2", "--eval_episodes=2",
         "--eval_batch=2", "--max_steps=8", "--robustness", "--robustness_variants=full", "--kinds=camera,support",
-        "--no_progress",
-        # fewer layers than `tiny` (every code path kept): two variants compile their train step here
-        "--set=model.vlm.llm.depth=1", "--set=model.vlm.dino.depth=2", "--set=model.vlm.siglip.depth=2",
-        "--set=model.pen.cross_layers=1", "--set=model.pen.self_layers=1", "--set=model.dit.depth=1",
-        "--set=diffusion.repeated_steps=2"]
+        "--no_progress", *(f"--set={k}={v}" for k, v in OVERRIDES.items())]   # two variants compile here
 
 
 def test_wilson_interval_matches_known_values():

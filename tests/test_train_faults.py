@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from tiny_slim import cli_flags, slim_tiny_config
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 STEPS = 12
@@ -19,9 +20,7 @@ STEPS = 12
 def _cmd(workdir, steps=STEPS):
     return [sys.executable, os.path.join(ROOT, "train.py"), "--config=configs/libero.py:tiny",
             f"--workdir={workdir}", f"--config.train.steps={steps}", "--config.train.ckpt_every=1",
-            "--config.train.log_every=1", "--config.train.max_to_keep=2",
-            # a slimmer tiny model (same code paths): six processes start and compile it
-            "--config.model.vlm.llm.depth=1", "--config.model.pen.self_layers=1", "--config.model.dit.depth=1"]
+            "--config.train.log_every=1", "--config.train.max_to_keep=2", *cli_flags()]
 
 
 @pytest.fixture(scope="module")
@@ -95,13 +94,11 @@ def test_sigterm_saves_and_exits_zero(tmp_path, env):
 
 
 def test_non_finite_steps_are_skipped_counted_and_then_stop_training(tmp_path):
-    from configs import libero
     from geovla_jax import parallel
     from geovla_jax.data.synthetic import synthetic_batch
     from geovla_jax.training import Trainer
-    config = libero.get_config("tiny")
-    config.train.global_batch = 4
-    good = synthetic_batch(config, 4)
+    config = slim_tiny_config()          # the batch size of train.py's tiny runs: one shared compile
+    good = synthetic_batch(config, config.train.global_batch)
     bad = dict(good, actions=np.full_like(good["actions"], np.nan))
     trainer = Trainer(config, parallel.make_mesh(config.train.mesh, jax.devices()[:1]), good)
     state = trainer.init_state(0)
@@ -118,9 +115,8 @@ def test_non_finite_steps_are_skipped_counted_and_then_stop_training(tmp_path):
 
 def test_consecutive_non_finite_steps_stop_training_with_a_checkpoint_and_a_clear_error(tmp_path):
     import train
-    from configs import libero
     from geovla_jax.data.synthetic import synthetic_batches, synthetic_statistics
-    config = libero.get_config("tiny")
+    config = slim_tiny_config()
     config.train.max_nonfinite = 2
     config.train.steps = 50
     # finite-looking validity flags over NaN points: the loss and gradients become NaN

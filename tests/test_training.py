@@ -9,6 +9,7 @@ import sys
 import jax
 import numpy as np
 import pytest
+from tiny_slim import slim_tiny_config
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 WORKER = os.path.join(ROOT, "tests", "workers", "sharded_steps.py")
@@ -87,8 +88,7 @@ def test_two_processes_of_two_devices_match_one_process_of_four(one_process_runs
 
 
 def _tiny(steps):
-    from configs import libero
-    config = libero.get_config("tiny")
+    config = slim_tiny_config()
     config.train.steps = steps
     config.train.ckpt_every = 2
     config.train.log_every = 1
@@ -144,11 +144,10 @@ def test_paper_config_fails_fast_naming_the_fields_to_set(tmp_path):
 
 
 def test_frozen_vision_and_llm_stay_fixed_while_the_rest_trains():
-    from configs import libero
     from geovla_jax import parallel
     from geovla_jax.data.synthetic import synthetic_batch
     from geovla_jax.training import Trainer
-    config = libero.get_config("tiny")
+    config = slim_tiny_config()
     config.model.vlm.freeze_vision = config.model.vlm.freeze_llm = True
     config.train.global_batch = 4
     batch = synthetic_batch(config, 4)

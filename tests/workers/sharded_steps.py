@@ -34,20 +34,14 @@ def main():
                                    num_processes=args.num_processes, process_id=args.process_id)
     import numpy as np
     from jax.experimental import multihost_utils
-    from configs import libero
     from geovla_jax import parallel
     from geovla_jax.data.synthetic import synthetic_batch
     from geovla_jax.training import Trainer
+    from tests.tiny_slim import slim_tiny_config
 
-    config = libero.get_config("tiny")
+    config = slim_tiny_config()                  # these steps compile five times across processes
     config.model.vlm.llm.vocab_size = 16384      # embedding = 16384 x 64 x 4 B = 4 MiB: sharded by the rule
     config.train.global_batch = 8
-    # Fewer layers than `tiny` (every code path kept): these steps compile five times across processes.
-    config.model.vlm.dino.depth = config.model.vlm.siglip.depth = 2
-    config.model.vlm.llm.depth = 1
-    config.model.pen.cross_layers = config.model.pen.self_layers = 1
-    config.model.dit.depth = 1
-    config.diffusion.repeated_steps = 2
     rows = config.train.global_batch // jax.process_count()
     lo = jax.process_index() * rows
     local = lambda step: {k: v[lo:lo + rows] for k, v in synthetic_batch(config, config.train.global_batch,
