@@ -10,7 +10,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(
 import ablate  # noqa: E402
 from tiny_slim import OVERRIDES  # noqa: E402
 
-ARGS = ["--base=tiny", "--suite=libero_object", "--tasks=0", "--variants=full,2d,random", "--seeds=0", "--steps=3",
+ARGS = ["--base=tiny", "--suite=libero_object", "--tasks=0", "--variants=full,random", "--seeds=0", "--steps=3",
         "--batch=4", "--ckpt_every=2", "--train_episodes=2", "--gen_batch=2", "--eval_episodes=2",
         "--eval_batch=2", "--max_steps=8", "--robustness", "--robustness_variants=full", "--kinds=camera,support",
         "--no_progress", *(f"--set={k}={v}" for k, v in OVERRIDES.items())]   # two variants compile here
@@ -33,18 +33,19 @@ def study(tmp_path_factory):
 
 def test_every_unit_runs_once_and_the_tables_pool_the_evaluation_files(study):
     root, first = study
-    # full: base + camera 15/30/45 + support removed; 2d: base only; random: base only, no training.
-    assert first == {"trained_steps": 6, "evaluations": 7}
+    # full: base + camera 15/30/45 + support removed; random: base only, no training.
+    assert first == {"trained_steps": 3, "evaluations": 6}
     assert not os.path.exists(os.path.join(root, "runs", "random", "seed0", "checkpoints"))
     evals = sorted(os.listdir(os.path.join(root, "runs", "full", "seed0", "eval")))
     assert evals == ["base.json", "camera_15.json", "camera_30.json", "camera_45.json", "support_removed.json"]
-    base = json.load(open(os.path.join(root, "runs", "2d", "seed0", "eval", "base.json")))
+    base = json.load(open(os.path.join(root, "runs", "full", "seed0", "eval", "base.json")))
     assert base["episodes"] == 2 and [t["task_id"] for t in base["tasks"]] == [0]
     table = open(os.path.join(root, "ablation.md")).read()
-    row = next(line for line in table.splitlines() if line.startswith("| 2D vs 3D | 2D baseline"))
+    row = next(line for line in table.splitlines() if line.startswith("| 2D vs 3D | GeoVLA"))
     lo, hi = ablate.wilson(base["successes"], 2)
     assert f"{100 * base['successes'] / 2:.1f} [{100 * lo:.1f}, {100 * hi:.1f}] | 2 |" in row
     assert any(line.startswith("| reference | uniform random actions") for line in table.splitlines())
+    assert any(line.startswith("| 2D vs 3D | 2D baseline (no point branch) | – | 0 |") for line in table.splitlines())
     robust = open(os.path.join(root, "robustness.md")).read()
     assert "### camera on libero_object" in robust and "### support on libero_object" in robust
     assert "### height" not in robust       # not asked for
@@ -54,7 +55,7 @@ def test_every_unit_runs_once_and_the_tables_pool_the_evaluation_files(study):
 
 def test_a_second_run_does_nothing_and_a_lost_unit_is_redone_alone(study):
     root, _ = study
-    eval_dir = os.path.join(root, "runs", "2d", "seed0", "eval")
+    eval_dir = os.path.join(root, "runs", "full", "seed0", "eval")
     before = open(os.path.join(root, "ablation.md")).read()
     assert ablate.main([f"--root={root}", *ARGS]) == {"trained_steps": 0, "evaluations": 0}
     assert open(os.path.join(root, "ablation.md")).read() == before

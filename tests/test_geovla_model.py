@@ -79,3 +79,20 @@ def test_tiny_geovla_overfits_one_batch(tiny_config, tiny_model, tiny_batch):
         losses.append(float(loss))
     first, last = np.mean(losses[:10]), np.mean(losses[-50:])
     assert last * 10 <= first, f"loss fell only from {first:.4f} to {last:.4f}"
+
+
+def test_2d_baseline_has_no_point_encoder_and_its_actions_ignore_the_points(tiny_config, tiny_batch):
+    from geovla_jax.models.geovla import init_params
+
+    config = tiny_config.copy_and_resolve_references()
+    config.model.use_point_branch = False
+    model = GeoVLA(config.model)
+    params = jax.jit(lambda r: init_params(model, config, r, tiny_batch))(jax.random.PRNGKey(0))
+    assert "pen" not in params["params"] and "vlm" in params["params"]
+    head = params["params"]["action_expert"]["head"]
+    head["kernel"] = 0.02 * jax.random.normal(jax.random.PRNGKey(1), head["kernel"].shape)
+    sample = jax.jit(lambda b: sample_actions(model, params, b, jax.random.PRNGKey(2), config, num_steps=2))
+    moved = dict(tiny_batch, points=tiny_batch["points"] + 0.3, point_valid=~tiny_batch["point_valid"])
+    recoloured = dict(tiny_batch, image=255 - tiny_batch["image"])
+    np.testing.assert_array_equal(sample(tiny_batch), sample(moved))
+    assert float(jnp.abs(sample(tiny_batch) - sample(recoloured)).max()) > 1e-6   # the image still counts

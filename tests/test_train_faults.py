@@ -45,6 +45,42 @@ def _steps_saved(workdir):
     return sorted(int(x) for x in os.listdir(d) if x.isdigit()) if os.path.isdir(d) else []
 
 
+# The in-process tests come first: they compile the slim train step into the persistent cache, which
+# the train.py subprocesses below then read instead of compiling it again.
+def test_non_finite_steps_are_skipped_counted_and_then_stop_training(tmp_path):
+    from geovla_jax import parallel
+    from geovla_jax.data.synthetic import synthetic_batch
+    from geovla_jax.training import Trainer
+    config = slim_tiny_config()          # the batch size of train.py's tiny runs: one shared compile
+    good = synthetic_batch(config, config.train.global_batch)
+    bad = dict(good, actions=np.full_like(good["actions"], np.nan))
+    trainer = Trainer(config, parallel.make_mesh(config.train.mesh, jax.devices()[:1]), good)
+    state = trainer.init_state(0)
+    before = jax.device_get(state.params)
+    state, metrics = trainer.step(state, trainer.global_batch(bad))
+    assert float(metrics["finite"]) == 0.0
+    assert int(state.nonfinite_steps) == 1 and int(state.nonfinite_total) == 1
+    for x, y in zip(jax.tree.leaves(before), jax.tree.leaves(jax.device_get(state.params))):
+        np.testing.assert_array_equal(x, y)
+    state, metrics = trainer.step(state, trainer.global_batch(good))
+    assert float(metrics["finite"]) == 1.0 and int(state.nonfinite_steps) == 0 and int(state.nonfinite_total) == 1
+    assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(state.params))
+
+
+def test_consecutive_non_finite_steps_stop_training_with_a_checkpoint_and_a_clear_error(tmp_path):
+    import train
+    from geovla_jax.data.synthetic import synthetic_batches, synthetic_statistics
+    config = slim_tiny_config()
+    config.train.max_nonfinite = 2
+    config.train.steps = 50
+    # finite-looking validity flags over NaN points: the loss and gradients become NaN
+    poisoned = (dict(b, points=np.full_like(b["points"], np.nan))
+                for b in synthetic_batches(config, config.train.global_batch))
+    with pytest.raises(train.NonFiniteError, match="2 consecutive steps"):
+        train.train(config, str(tmp_path), data=(poisoned, synthetic_statistics(config)), progress=False)
+    assert _steps_saved(tmp_path) == [2]
+
+
 def test_sigkill_at_random_points_then_resume_matches_an_uninterrupted_run(tmp_path, env):
     ref = tmp_path / "ref"
     subprocess.run(_cmd(ref), cwd=ROOT, env=env, check=True, capture_output=True, timeout=900)
@@ -91,37 +127,3 @@ def test_sigterm_saves_and_exits_zero(tmp_path, env):
     assert saved and saved[-1] < 10_000
     step, _ = _final_params(run)
     assert step == saved[-1]
-
-
-def test_non_finite_steps_are_skipped_counted_and_then_stop_training(tmp_path):
-    from geovla_jax import parallel
-    from geovla_jax.data.synthetic import synthetic_batch
-    from geovla_jax.training import Trainer
-    config = slim_tiny_config()          # the batch size of train.py's tiny runs: one shared compile
-    good = synthetic_batch(config, config.train.global_batch)
-    bad = dict(good, actions=np.full_like(good["actions"], np.nan))
-    trainer = Trainer(config, parallel.make_mesh(config.train.mesh, jax.devices()[:1]), good)
-    state = trainer.init_state(0)
-    before = jax.device_get(state.params)
-    state, metrics = trainer.step(state, trainer.global_batch(bad))
-    assert float(metrics["finite"]) == 0.0
-    assert int(state.nonfinite_steps) == 1 and int(state.nonfinite_total) == 1
-    for x, y in zip(jax.tree.leaves(before), jax.tree.leaves(jax.device_get(state.params))):
-        np.testing.assert_array_equal(x, y)
-    state, metrics = trainer.step(state, trainer.global_batch(good))
-    assert float(metrics["finite"]) == 1.0 and int(state.nonfinite_steps) == 0 and int(state.nonfinite_total) == 1
-    assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(state.params))
-
-
-def test_consecutive_non_finite_steps_stop_training_with_a_checkpoint_and_a_clear_error(tmp_path):
-    import train
-    from geovla_jax.data.synthetic import synthetic_batches, synthetic_statistics
-    config = slim_tiny_config()
-    config.train.max_nonfinite = 2
-    config.train.steps = 50
-    # finite-looking validity flags over NaN points: the loss and gradients become NaN
-    poisoned = (dict(b, points=np.full_like(b["points"], np.nan))
-                for b in synthetic_batches(config, config.train.global_batch))
-    with pytest.raises(train.NonFiniteError, match="2 consecutive steps"):
-        train.train(config, str(tmp_path), data=(poisoned, synthetic_statistics(config)), progress=False)
-    assert _steps_saved(tmp_path) == [2]

@@ -49,22 +49,30 @@ def _assert_same(a, b, atol=1e-5):
 
 @pytest.fixture(scope="module")
 def one_process_runs(tmp_path_factory):
-    """In one 8-device process: 8 devices (2 data x 4 fsdp), 1 device, 4 devices (1 x 4)."""
+    """Single-process runs on 8 devices (2 data x 4 fsdp), 1 device and 4 devices (1 x 4).
+
+    Three processes at once: each compile is mostly one thread, so they share the 2 cores.
+    """
     out = tmp_path_factory.mktemp("one_process")
-    _wait(_run(out, "8:2,4 1:1,1 4:1,4", 8))
+    runs = {"fsdp8": "8:2,4", "single": "1:1,1", "fsdp4": "4:1,4"}
+    procs = []
+    for name, run in runs.items():
+        (out / name).mkdir()
+        procs.append(_run(out / name, run, 8))
+    _wait(*procs)
     return out
 
 
 def test_fsdp_on_8_devices_matches_one_device(one_process_runs):
-    sharded, meta = _load(str(one_process_runs / "run0"))
-    single, _ = _load(str(one_process_runs / "run1"))
+    sharded, meta = _load(str(one_process_runs / "fsdp8" / "run0"))
+    single, _ = _load(str(one_process_runs / "single" / "run0"))
     assert meta["devices"] == 8
     _assert_same(sharded, single)
     assert sharded["losses"][1] != sharded["losses"][0]  # the params really changed between steps
 
 
 def test_parameters_of_at_least_4_mib_are_sharded_and_small_ones_replicated(one_process_runs):
-    _, meta = _load(str(one_process_runs / "run0"))
+    _, meta = _load(str(one_process_runs / "fsdp8" / "run0"))
     big = {k: s for k, s in meta["specs"].items() if meta["nbytes"][k] >= 4 * 2**20}
     assert big, "the test config must have at least one parameter of 4 MiB"
     assert all("fsdp" in s for s in big.values()), big
@@ -82,7 +90,7 @@ def test_two_processes_of_two_devices_match_one_process_of_four(one_process_runs
              for i in range(2)]
     _wait(*procs)
     multi, meta = _load(str(tmp_path / "run0"))
-    single, _ = _load(str(one_process_runs / "run2"))
+    single, _ = _load(str(one_process_runs / "fsdp4" / "run0"))
     assert meta["devices"] == 4
     _assert_same(multi, single)
 
