@@ -82,16 +82,6 @@ def settings(kind: str):
     return out
 
 
-def _set(config, dotted: str, value):
-    node = config
-    *parents, leaf = dotted.split(".")
-    for p in parents:
-        node = node[p]
-    if leaf not in node:
-        raise KeyError(f"config has no field {dotted!r}")
-    node[leaf] = value
-
-
 def make_config(args, variant: str, seed: int):
     from configs import libero
 
@@ -105,15 +95,15 @@ def make_config(args, variant: str, seed: int):
     c.train.ckpt_every = args.ckpt_every
     c.train.log_every = max(1, min(50, args.steps))
     c.train.mesh.data, c.train.mesh.fsdp = 1, -1
+    overrides = {}
     for item in args.set:
         key, value = item.split("=", 1)
         try:
-            value = ast.literal_eval(value)
+            overrides[key] = ast.literal_eval(value)
         except (ValueError, SyntaxError):
-            pass                 # a bare string
-        _set(c, key, value)
-    for key, value in VARIANTS[variant][1].items():
-        _set(c, key, value)
+            overrides[key] = value          # a bare string
+    c.update_from_flattened_dict(overrides)  # the config is locked: an unknown key is a KeyError
+    c.update_from_flattened_dict(VARIANTS[variant][1])
     return c
 
 
@@ -143,22 +133,16 @@ def _read_json(path):
         return json.load(f)
 
 
-def _write_json(path, value):
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "w") as f:
-        json.dump(value, f, indent=1)
-    os.replace(tmp, path)
-
-
 def run_one(args, variant: str, seed: int, source, log) -> dict:
     """Train (or resume) and evaluate one (variant, seed); returns what was done in this call."""
     import jax
 
     import train as train_script
     from geovla_jax import checkpoints, evaluation
+    from geovla_jax.data.pipeline import _write_json   # atomic: a killed study leaves no torn JSON
     from geovla_jax.policy import GeoVLAPolicy, OpenLoop
     from geovla_jax.sim import env as sim_env
+    from geovla_jax.sim import suites
 
     workdir = os.path.join(args.root, "runs", variant, f"seed{seed}")
     info_path = os.path.join(workdir, "run.json")
@@ -184,9 +168,8 @@ def run_one(args, variant: str, seed: int, source, log) -> dict:
 
     wanted = [("base", None, args.tasks)]
     if args.robustness and variant in args.robustness_variants:
-        env_tasks = sim_env.make_env(args.suite, image_size=args.image_size).tasks
         for kind in args.kinds:
-            ids = [i for i in applicable_tasks(env_tasks, kind) if args.tasks is None or i in args.tasks]
+            ids = [i for i in applicable_tasks(suites.get_suite(args.suite), kind) if args.tasks is None or i in args.tasks]
             if ids:
                 wanted += [(name, var, ids) for name, var in settings(kind) if name != "base"]
     missing = [w for w in wanted if not os.path.exists(os.path.join(workdir, "eval", f"{w[0]}.json"))]

@@ -91,6 +91,20 @@ def random_tree(abstract, seed: int = 0, scale: float = 0.02, dtype=None, zeros:
     return jax.jit(make, out_shardings=shardings)()
 
 
+def random_params(config, dtype=None):
+    """Random-valued GeoVLA params of `config` (shapes from eval_shape of the model's init), for timing."""
+    import jax
+    import jax.numpy as jnp
+
+    from geovla_jax.data.synthetic import synthetic_batch
+    from geovla_jax.models.geovla import GeoVLA, init_params
+
+    model = GeoVLA(config.model)
+    example = {k: jnp.asarray(v) for k, v in synthetic_batch(config, 1).items()}
+    abstract = jax.eval_shape(lambda r: init_params(model, config, r, example), jax.random.PRNGKey(0))
+    return random_tree(abstract, dtype=dtype)
+
+
 def random_train_state(trainer, seed: int = 0):
     """A TrainState for timing: random params, zero optimizer moments and counters, on the state shardings."""
     abstract, shardings = trainer.abstract_state, trainer.state_sharding

@@ -41,12 +41,10 @@ def main():
 
     import time
     import jax
-    import jax.numpy as jnp
     import numpy as np
     from configs import libero
     from geovla_jax import flops
-    from geovla_jax.data.synthetic import synthetic_batch, synthetic_statistics
-    from geovla_jax.models.geovla import GeoVLA, init_params
+    from geovla_jax.data.synthetic import synthetic_statistics
     from geovla_jax.policy import GeoVLAPolicy
 
     print(common.environment())
@@ -54,12 +52,8 @@ def main():
     config.model.vlm.checkpoint = "none"
     if args.steps:
         config.diffusion.num_inference_steps = args.steps
-    model = GeoVLA(config.model)
-    example = {k: jnp.asarray(v) for k, v in synthetic_batch(config, 1).items()}
-    dtype = jnp.dtype(args.param_dtype)
     t0 = time.perf_counter()
-    abstract = jax.eval_shape(lambda r: init_params(model, config, r, example), jax.random.PRNGKey(0))
-    params = common.random_tree(abstract, seed=0, dtype=dtype)   # one small fill per shape, not the init
+    params = common.random_params(config, dtype=args.param_dtype)   # a fill program, not the model's init
     jax.block_until_ready(params)
     n_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(params))
     print(f"variant={args.variant} params={n_params / 1e9:.3f}B param_dtype={args.param_dtype} "

@@ -28,23 +28,16 @@ def main():
     ap.add_argument("--param_dtype", default="bfloat16")
     args = ap.parse_args()
 
-    import jax
-    import jax.numpy as jnp
-
     from configs import libero
     from geovla_jax import evaluation
-    from geovla_jax.data.synthetic import synthetic_batch, synthetic_statistics
-    from geovla_jax.models.geovla import GeoVLA, init_params
+    from geovla_jax.data.synthetic import synthetic_statistics
     from geovla_jax.policy import GeoVLAPolicy, OpenLoop
     from geovla_jax.sim import env as sim_env
 
     print(common.environment(), flush=True)
     config = libero.get_config(args.variant)
     config.model.vlm.checkpoint = "none"
-    model = GeoVLA(config.model)
-    example = {k: jnp.asarray(v) for k, v in synthetic_batch(config, 1).items()}
-    abstract = jax.eval_shape(lambda r: init_params(model, config, r, example), jax.random.PRNGKey(0))
-    params = common.random_tree(abstract, dtype=args.param_dtype)
+    params = common.random_params(config, dtype=args.param_dtype)
     policy = GeoVLAPolicy(config, params, synthetic_statistics(config))
     env = sim_env.make_env(args.suite, image_size=args.image_size)
     kwargs = dict(image_size=args.image_size, batch_size=args.batch, env=env, max_steps=args.max_steps or None,

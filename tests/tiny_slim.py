@@ -16,12 +16,7 @@ def slim_tiny_config():
     from configs import libero
 
     config = libero.get_config("tiny")
-    for dotted, value in OVERRIDES.items():
-        node = config
-        *parents, leaf = dotted.split(".")
-        for p in parents:
-            node = node[p]
-        node[leaf] = value
+    config.update_from_flattened_dict(OVERRIDES)
     return config
 
 
