@@ -61,8 +61,8 @@ def main(argv):
     if not _CHECKPOINT.value:
         raise app.UsageError("--checkpoint=DIR is required")
     from geovla_jax import evaluation
-    from geovla_jax.policy import GeoVLAPolicy
-    from geovla_jax.strategies import make_strategy
+    from geovla_jax.serving.policy import GeoVLAPolicy
+    from geovla_jax.serving.strategies import make_strategy
 
     policy = GeoVLAPolicy.load(_CHECKPOINT.value)
     config_eval = (_CONFIG.value or policy.config).get("eval")

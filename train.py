@@ -1,4 +1,4 @@
-"""Train GeoVLA (the command line of `geovla_jax.train_loop.train`).
+"""Train GeoVLA (the command line of `geovla_jax.training.loop.train`).
 
   python train.py --config=configs/libero.py:tiny --workdir=/tmp/geovla_tiny
   python train.py --config=configs/libero.py --workdir=DIR \
@@ -26,12 +26,12 @@ def main(argv):
     absl_logging.set_verbosity(absl_logging.WARNING)  # orbax logs every save step at INFO
     if _WORKDIR.value is None:
         raise app.UsageError("--workdir is required")
-    from geovla_jax import train_loop
+    from geovla_jax.training import loop
 
     config = _CONFIG.value
     try:
-        _, last = train_loop.train(config, _WORKDIR.value, train_loop.StopSignal())
-    except train_loop.ConfigError as e:
+        _, last = loop.train(config, _WORKDIR.value, loop.StopSignal())
+    except loop.ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print("final:", {k: round(v, 5) if isinstance(v, float) else v for k, v in last.items()})

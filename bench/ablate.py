@@ -7,7 +7,7 @@
 
 One suite, fixed seeds. The MJX expert generates the demonstrations once (kept as an .npz, so no
 TensorFlow is needed: this runs on the accelerator hosts); every (variant, seed) trains from its own
-work dir with `train_loop.train` and is evaluated closed loop on `--eval_episodes` episodes per task (the
+work dir with `loop.train` and is evaluated closed loop on `--eval_episodes` episodes per task (the
 suite's fixed initial states k % 50, as in the demonstrations: a test of the closed-loop skill), then
 under the 3D variations for the variants named by `--robustness_variants`. Work is saved unit by unit
 (checkpoints every `--ckpt_every` steps, one JSON per evaluation), so a killed or time-limited study
@@ -136,11 +136,12 @@ def run_one(args, variant: str, seed: int, source, log) -> dict:
     """Train (or resume) and evaluate one (variant, seed); returns what was done in this call."""
     import jax
 
-    from geovla_jax import train_loop
-    from geovla_jax import checkpoints, evaluation
-    from geovla_jax.evaluation import write_json   # atomic: a killed study leaves no torn JSON
-    from geovla_jax.policy import GeoVLAPolicy
-    from geovla_jax.strategies import OpenLoop
+    from geovla_jax.training import loop
+    from geovla_jax import checkpoints
+    from geovla_jax import evaluation
+    from geovla_jax.shared.files import write_json   # atomic: a killed study leaves no torn JSON
+    from geovla_jax.serving.policy import GeoVLAPolicy
+    from geovla_jax.serving.strategies import OpenLoop
     from geovla_jax.sim import env as sim_env
     from geovla_jax.sim import suites
 
@@ -162,7 +163,7 @@ def run_one(args, variant: str, seed: int, source, log) -> dict:
         # a function of the start step: an interrupted run resumes at its step without replaying the data
         data = (lambda start: source.batches(config.train.global_batch, seed=seed, start_step=start),
                 source.statistics())
-        _, last = train_loop.train(config, workdir, progress=args.progress, data=data)
+        _, last = loop.train(config, workdir, progress=args.progress, data=data)
         info["train_s"] += time.time() - t0
         info["final_loss"] = last.get("loss")
         done["trained_steps"] = config.train.steps - start

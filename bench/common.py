@@ -157,7 +157,7 @@ def random_params(config, dtype=None):
 
     from geovla_jax.data.synthetic import synthetic_batch
     from geovla_jax.models.geovla import GeoVLA, init_params
-    from geovla_jax.transforms import model_inputs
+    from geovla_jax.shared.transforms import model_inputs
 
     model = GeoVLA(config.model)
     example = {k: jnp.asarray(v) for k, v in model_inputs(synthetic_batch(config, 1), config).items()}

@@ -31,7 +31,7 @@ PRESETS = {
 
 def random_observation(config, batch, seed=0):
     import numpy as np
-    from geovla_jax import geometry
+    from geovla_jax.shared import geometry
     rng = np.random.default_rng(seed)
     size = config.model.vlm.image_size
     cam = np.asarray(geometry.look_at((0.0, -0.8, 0.9), (0.0, 0.0, 0.0)))
@@ -62,7 +62,7 @@ def component_fns(policy):
     reads, made from the batch's depth as in `act`), and the DDIM loop from given features."""
     import jax
     import jax.numpy as jnp
-    from geovla_jax import transforms
+    from geovla_jax.shared import transforms
     from geovla_jax.models.geovla import actions_from_features, inference_modes
     from geovla_jax.models.prismatic import image_to_pixel_values
 
@@ -92,9 +92,9 @@ def component_fns(policy):
 def run_form(args, base, params, form, batches, budget):
     """Build the policy of one form and print its rows (see the module docstring)."""
     import jax
-    from geovla_jax import flops
+    from geovla_jax.training import flops
     from geovla_jax.data.synthetic import synthetic_batch, synthetic_statistics
-    from geovla_jax.policy import GeoVLAPolicy
+    from geovla_jax.serving.policy import GeoVLAPolicy
 
     config = form_config(base, form)
     t0 = time.perf_counter()

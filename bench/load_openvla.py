@@ -72,11 +72,11 @@ def main():
     import numpy as np
     from safetensors.numpy import save_file
 
-    from geovla_jax import parallel
+    from geovla_jax.shared import parallel
     from geovla_jax.configs import libero
     from geovla_jax.data.synthetic import synthetic_batch
-    from geovla_jax.training import Trainer
-    from geovla_jax.weights import openvla, sharded
+    from geovla_jax.training.step import Trainer
+    from geovla_jax.checkpoints import openvla, sharded
 
     print(common.environment())
     mlp = args.mlp or int(round(args.width * 11008 / 4096 / 64)) * 64

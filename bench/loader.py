@@ -61,7 +61,7 @@ def first_batch_s(config, start_step: int) -> float:
 def measure(config, batches: int, on_device: bool):
     import jax
 
-    from geovla_jax import transforms
+    from geovla_jax.shared import transforms
     from geovla_jax.data import pipeline
 
     it = pipeline.make_train_iterator(config, seed=0, process_index=0, process_count=1)

@@ -28,9 +28,9 @@ def main():
     import jax
     import numpy as np
     from geovla_jax.configs import libero
-    from geovla_jax import parallel
-    from geovla_jax.batch import expected_shapes
-    from geovla_jax.training import Trainer
+    from geovla_jax.shared import parallel
+    from geovla_jax.shared.batch import expected_shapes
+    from geovla_jax.training.step import Trainer
 
     config = libero.get_config(args.variant)
     config.model.vlm.checkpoint = "none"

@@ -30,8 +30,8 @@ def host_loop(env, policy, t_ids, i_ids, k, max_steps):
     """The per-step loop evaluation.rollout replaced: three dispatches and a sync per control step."""
     import jax
     import numpy as np
-    from geovla_jax.evaluation import observation
-    from geovla_jax.strategies import OpenLoop
+    from geovla_jax.evaluation.suite_eval import observation
+    from geovla_jax.serving.strategies import OpenLoop
 
     strategy = OpenLoop(k)
     state = env.reset(jax.random.PRNGKey(0), t_ids, i_ids)
@@ -56,7 +56,7 @@ def main():
 
     import numpy as np
     from geovla_jax import evaluation
-    from geovla_jax.strategies import OpenLoop
+    from geovla_jax.serving.strategies import OpenLoop
     from geovla_jax.sim import env as sim_env
 
     print(common.environment(), flush=True)

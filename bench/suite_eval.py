@@ -31,8 +31,8 @@ def main():
     from geovla_jax.configs import libero
     from geovla_jax import evaluation
     from geovla_jax.data.synthetic import synthetic_statistics
-    from geovla_jax.policy import GeoVLAPolicy
-    from geovla_jax.strategies import OpenLoop
+    from geovla_jax.serving.policy import GeoVLAPolicy
+    from geovla_jax.serving.strategies import OpenLoop
     from geovla_jax.sim import env as sim_env
 
     print(common.environment(), flush=True)

@@ -28,10 +28,11 @@ def component_fns(config, params, batch):
     import jax
     import jax.numpy as jnp
     import numpy as np
-    from geovla_jax import diffusion, transforms
+    from geovla_jax.models import diffusion
+    from geovla_jax.shared import transforms
     from geovla_jax.models.geovla import GeoVLA
     from geovla_jax.models.prismatic import image_to_pixel_values
-    from geovla_jax.training import make_optimizer, trainable_mask
+    from geovla_jax.training.step import make_optimizer, trainable_mask
 
     model = GeoVLA(config.model)
     v, p = config.model.vlm, params["params"]
@@ -114,7 +115,7 @@ def main():
 
     import time
     import jax
-    from geovla_jax import flops
+    from geovla_jax.training import flops
     from geovla_jax.data.synthetic import synthetic_batch
 
     budget = common.Budget(args.budget_s)

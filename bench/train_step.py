@@ -7,7 +7,7 @@
 
 A variant is `base` or `:`-separated config overrides (full paths), comma between variants; each is built,
 compiled and timed in turn in this process, its row printed as soon as measured; rows past --budget_s are
-skipped. MFU = analytic model FLOPs (geovla_jax.flops) / step time / peak, against the card's spec sheet
+skipped. MFU = analytic model FLOPs (geovla_jax.training.flops) / step time / peak, against the card's spec sheet
 peak (989 TFLOP/s dense bf16 for H100/H200) and, with --peak, the matmul peak measured in the same run.
 --profile_dir writes a jax.profiler trace of 3 steps of the first variant there.
 """
@@ -51,9 +51,9 @@ def measure_step(config, steps: int, profile_dir: str = ""):
     Returns dict(step_s, compile_s, loss, params)."""
     import jax
     import numpy as np
-    from geovla_jax import parallel
+    from geovla_jax.shared import parallel
     from geovla_jax.data.synthetic import synthetic_batch
-    from geovla_jax.training import Trainer
+    from geovla_jax.training.step import Trainer
 
     b = config.train.global_batch
     mesh = parallel.make_mesh(config.train.mesh, jax.devices()[:1])
@@ -93,7 +93,7 @@ def main():
     args = ap.parse_args()
 
     import jax
-    from geovla_jax import flops
+    from geovla_jax.training import flops
 
     budget = common.Budget(args.budget_s)
     print(common.environment(), flush=True)

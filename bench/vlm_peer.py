@@ -53,7 +53,7 @@ def jax_worker(args):
     import jax.numpy as jnp
     import numpy as np
     import optax
-    from geovla_jax.models import inference_form
+    from geovla_jax.serving import inference_form
     from geovla_jax.models.llama import Llama
     from geovla_jax.models.prismatic import PrismaticVLM
 

@@ -6,7 +6,7 @@
 1. Expert demonstrations of two of LIBERO's `libero_goal` tasks (one layout, different goals: task 0
    "open the middle drawer of the cabinet", task 7 "turn on the stove"), rendered at 32 px, written once
    as an RLDS dataset under `--cache` (reused when present).
-2. `train_loop.train` on it with the `tiny` config (same code paths as the 7B model, toy widths), resumable
+2. `loop.train` on it with the `tiny` config (same code paths as the 7B model, toy widths), resumable
    from `--workdir`.
 3. Closed-loop MJX evaluation of the trained policy and of uniform random actions on the same episodes,
    printed as one markdown table and written as JSON/markdown under `<workdir>/eval`. The episodes start
@@ -89,17 +89,17 @@ def main(argv):
     t_data = time.time()
 
     workdir = _WORKDIR.value
-    from geovla_jax import train_loop
+    from geovla_jax.training import loop
 
     config = demo_config(os.path.abspath(data_dir), _STEPS.value)
     print(f"[demo] training the tiny GeoVLA for {config.train.steps} steps in {workdir}")
-    _, last = train_loop.train(config, workdir)
+    _, last = loop.train(config, workdir)
     print(f"[demo] final loss {last.get('loss', float('nan')):.4f}")
     t_train = time.time()
 
     from geovla_jax import evaluation
-    from geovla_jax.policy import GeoVLAPolicy
-    from geovla_jax.strategies import OpenLoop
+    from geovla_jax.serving.policy import GeoVLAPolicy
+    from geovla_jax.serving.strategies import OpenLoop
     from geovla_jax.sim import env as sim_env
 
     env = sim_env.make_env(DEMO_SUITE, image_size=32)

@@ -25,7 +25,7 @@ def tiny_batch(tiny_config):
     """The model's input (points, not depth) of a synthetic batch of 4."""
     import jax.numpy as jnp
     from geovla_jax.data.synthetic import synthetic_batch
-    from geovla_jax.transforms import model_inputs
+    from geovla_jax.shared.transforms import model_inputs
     return {k: jnp.asarray(v) for k, v in model_inputs(synthetic_batch(tiny_config, 4, seed=0), tiny_config).items()}
 
 

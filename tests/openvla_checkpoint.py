@@ -10,7 +10,7 @@ import json
 
 import numpy as np
 
-from geovla_jax.weights import openvla
+from geovla_jax.checkpoints import openvla
 
 # openvla/openvla-7b's config.json (fields that bear on the architecture, verbatim; norm_stats dropped).
 OPENVLA_7B_CONFIG = {

@@ -1,6 +1,6 @@
 """A float64 reference of the point map: every pixel back-projected by the documented formula, one at a time.
 
-Deliberately naive (no shared code with geovla_jax/transforms.py), so tests compare the one definition
+Deliberately naive (no shared code with geovla_jax/shared/transforms.py), so tests compare the one definition
 with the formula itself rather than with another copy of it.
 """
 

@@ -79,7 +79,7 @@ def test_dynamic_top1_routing_uses_one_expert_per_token_and_balance_loss_bounds(
 
 @pytest.mark.parametrize("routing", ["static", "dynamic"])
 def test_fused_experts_compute_the_unfused_mixture(moe_inputs, routing):
-    from geovla_jax.models.inference_form import fuse_projections
+    from geovla_jax.serving.inference_form import fuse_projections
 
     weights = jnp.array([[0.5, 0.5], [1.0, 0.0], [0.0, 1.0]])
     ffn = MoeFfn(routing, 32)

@@ -17,8 +17,9 @@ import numpy as np
 import pytest
 
 from geovla_jax.configs import libero
-from geovla_jax import batch as batch_contract
-from geovla_jax import checkpoints, geometry, parallel
+from geovla_jax.shared import batch as batch_contract
+from geovla_jax import checkpoints
+from geovla_jax.shared import geometry, parallel
 from geovla_jax.data import normalization, tokenizer
 from geovla_jax.data.synthetic import synthetic_batch
 
@@ -43,7 +44,7 @@ def test_bad_depth_is_masked_never_nan(bad):
 
 
 def test_all_invalid_point_map_passes_the_contract_and_is_all_masked(config):
-    from geovla_jax.transforms import model_inputs
+    from geovla_jax.shared.transforms import model_inputs
     b = synthetic_batch(config, 2)
     b["depth"][:] = 0.0                    # no return anywhere
     batch_contract.check_batch(b, config)  # a legal batch: the PEN masks every token (tests/test_pen.py)
@@ -125,7 +126,7 @@ def test_missing_dataset_is_named_with_what_the_data_dir_has(toy_rlds):
     ((("toy",),), r"entry \('toy',\) must be \(name, weight\) or \(name, weight, layout\)"),
 ])
 def test_a_malformed_mixture_is_named_before_anything_runs(toy_rlds, datasets, match):
-    from geovla_jax.train_loop import ConfigError, check_config
+    from geovla_jax.training.loop import ConfigError, check_config
     c = _rlds_config(toy_rlds)
     c.data.datasets = datasets
     with pytest.raises(ConfigError, match=match):
@@ -197,7 +198,7 @@ def test_unknown_ablation_value_is_named(field, value):
     c = libero.get_config("tiny")
     section, name = field.split(".")
     setattr(c.model[section], name, value)
-    from geovla_jax.transforms import model_inputs
+    from geovla_jax.shared.transforms import model_inputs
     b = {k: jax.ShapeDtypeStruct(v.shape, v.dtype) for k, v in model_inputs(synthetic_batch(c, 1), c).items()}
     with pytest.raises(ValueError, match=value):
         jax.eval_shape(lambda r, b: init_params(GeoVLA(c.model), c, r, b), jax.random.PRNGKey(0), b)
@@ -208,7 +209,7 @@ def test_unknown_ablation_value_is_named(field, value):
 @pytest.fixture(scope="module")
 def saved_checkpoint(tmp_path_factory, config):
     from geovla_jax.models.geovla import GeoVLA
-    from geovla_jax.training import create_train_state
+    from geovla_jax.training.step import create_train_state
     from geovla_jax.data.synthetic import synthetic_statistics
     workdir = tmp_path_factory.mktemp("ckpt")
     b = {k: jnp.asarray(v) for k, v in synthetic_batch(config, 1).items()}
@@ -237,7 +238,7 @@ def test_workdir_without_a_complete_checkpoint(tmp_path):
 
 
 def test_truncated_checkpoint_file_gives_a_clear_error(saved_checkpoint, tmp_path):
-    from geovla_jax.policy import GeoVLAPolicy
+    from geovla_jax.serving.policy import GeoVLAPolicy
     work = _copy(saved_checkpoint, tmp_path / "trunc")
     files = [f for f in glob.glob(str(work / "checkpoints" / "1" / "state" / "**" / "*"), recursive=True)
              if os.path.isfile(f) and os.path.getsize(f) > 1000]
@@ -251,7 +252,7 @@ def test_truncated_checkpoint_file_gives_a_clear_error(saved_checkpoint, tmp_pat
 
 def test_checkpoint_with_missing_state_files(saved_checkpoint, tmp_path):
     import shutil
-    from geovla_jax.policy import GeoVLAPolicy
+    from geovla_jax.serving.policy import GeoVLAPolicy
     work = _copy(saved_checkpoint, tmp_path / "missing")
     shutil.rmtree(work / "checkpoints" / "1" / "state")
     with pytest.raises(checkpoints.CheckpointError, match="missing"):
@@ -259,7 +260,7 @@ def test_checkpoint_with_missing_state_files(saved_checkpoint, tmp_path):
 
 
 def test_checkpoint_of_another_architecture_is_refused(saved_checkpoint, tmp_path):
-    from geovla_jax.checkpoints import restore_params
+    from geovla_jax.checkpoints.orbax_store import restore_params
     config, _, manager, step = checkpoints.load_for_inference(str(saved_checkpoint))
     other = libero.get_config("tiny")
     other.model.dit.width = 48  # a different action expert
@@ -288,7 +289,7 @@ def _obs(b=2, size=32):
     (lambda o: o["state"].__setitem__((0, 0), np.nan), r"state'\] has non-finite"),
 ])
 def test_bad_policy_observation_is_named(config, edit, match):
-    from geovla_jax.policy import ObservationError, validate_observation
+    from geovla_jax.serving.policy import ObservationError, validate_observation
     obs = _obs()
     edit(obs)
     with pytest.raises(ObservationError, match=match):

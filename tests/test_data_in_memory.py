@@ -87,7 +87,7 @@ def test_the_train_steps_point_map_is_the_episodes_own_depth_back_projected_at_t
     from reference_points import reference_points
     from scipy.spatial.transform import Rotation
 
-    from geovla_jax import transforms
+    from geovla_jax.shared import transforms
 
     config = _config()
     episodes = _episodes()

@@ -6,10 +6,10 @@ import pytest
 
 tfds = pytest.importorskip("tensorflow_datasets")
 
-from geovla_jax import geometry  # noqa: E402
-from geovla_jax.batch import check_batch  # noqa: E402
+from geovla_jax.shared import geometry  # noqa: E402
+from geovla_jax.shared.batch import check_batch  # noqa: E402
 from geovla_jax.data import pipeline  # noqa: E402
-from geovla_jax.transforms import model_inputs  # noqa: E402
+from geovla_jax.shared.transforms import model_inputs  # noqa: E402
 from geovla_jax.data.toy_episodes import camera_looking_down, intrinsics  # noqa: E402
 
 H = 20  # OpenVLA's LIBERO images are 256 px; any size resizes to the model's
@@ -170,8 +170,8 @@ def test_depth_and_rgb_only_datasets_train_together_from_one_config_on_two_proce
     """Both processes' rows (balanced frame shares of each dataset) make the global batch of the step."""
     import jax
 
-    from geovla_jax import parallel
-    from geovla_jax.training import Trainer
+    from geovla_jax.shared import parallel
+    from geovla_jax.training.step import Trainer
 
     c = _mixture(published_dir)
     iters = [pipeline.make_train_iterator(c, seed=0, process_index=p, process_count=2) for p in range(2)]

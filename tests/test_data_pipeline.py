@@ -9,7 +9,7 @@ import pytest
 
 tfds = pytest.importorskip("tensorflow_datasets")
 
-from geovla_jax.batch import check_batch  # noqa: E402
+from geovla_jax.shared.batch import check_batch  # noqa: E402
 from geovla_jax.data import normalization, pipeline, rlds, rlds_writer  # noqa: E402
 from geovla_jax.data.toy_episodes import FOCAL, SIZE, make_episode  # noqa: E402
 
@@ -147,7 +147,7 @@ def test_two_processes_split_the_frames_exactly_once_between_them(data_dir):
 
 
 def test_point_map_equals_hand_computed_points_and_bad_depth_is_masked(data_dir):
-    from geovla_jax.transforms import model_inputs
+    from geovla_jax.shared.transforms import model_inputs
 
     config = _config(data_dir)
     config.data.workspace_max = (0.25, 1.0, 1.0)
@@ -177,7 +177,7 @@ def test_point_map_equals_hand_computed_points_and_bad_depth_is_masked(data_dir)
 def test_datasets_of_other_depth_resolutions_batch_together_each_row_back_projecting_its_own_pixels(data_dir):
     from reference_points import reference_points
 
-    from geovla_jax.transforms import model_inputs
+    from geovla_jax.shared.transforms import model_inputs
 
     config = _config(data_dir, datasets=(("toy", 1.0), ("wide", 1.0)), batch=8)
     batch = next(pipeline.make_train_iterator(config, seed=0, with_frame_ids=True))

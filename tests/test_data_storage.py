@@ -43,7 +43,7 @@ def _epoch(config):
 def test_a_dataset_on_a_gfile_filesystem_reads_like_the_same_dataset_on_disk(tmp_path):
     from toy_rlds import write_toy
 
-    from geovla_jax.train_loop import ConfigError, check_config
+    from geovla_jax.training.loop import ConfigError, check_config
 
     write_toy(tmp_path, "toy", LENGTHS, shards=2)
     remote = "ram://tfds_storage_test"

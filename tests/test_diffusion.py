@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from geovla_jax import diffusion
+from geovla_jax.models import diffusion
 
 
 @pytest.mark.parametrize("t", [0, 1, 17, 50, 98, 99])

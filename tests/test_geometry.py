@@ -4,7 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from geovla_jax import geometry
+from geovla_jax.shared import geometry
 
 
 def _random_camera(rng):
@@ -77,7 +77,7 @@ def test_ee_pose_frame_rotates_into_end_effector_axes():
 
 
 def test_workspace_crop_invalidates_outside_points():
-    from geovla_jax.transforms import point_map
+    from geovla_jax.shared.transforms import point_map
 
     depth = np.array([[0.1, 2.0]], np.float32)       # K = I at u = 0, 1: points (0, 0, 0.1) and (2, 0, 2)
     args = (depth, np.arange(2), np.arange(1), np.eye(3, dtype=np.float32), np.eye(4, dtype=np.float32),

@@ -15,7 +15,7 @@ import pytest
 
 from geovla_jax.configs import libero
 from geovla_jax.models.prismatic import PrismaticVLM
-from geovla_jax.weights import openvla
+from geovla_jax.checkpoints import openvla
 from openvla_checkpoint import OPENVLA_7B_CONFIG, tiny_openvla_config, write_checkpoint
 
 

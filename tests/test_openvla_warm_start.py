@@ -15,9 +15,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from geovla_jax import checkpoints, train_loop
-from geovla_jax.errors import CheckpointError
-from geovla_jax.weights import openvla
+from geovla_jax import checkpoints
+from geovla_jax.training import loop
+from geovla_jax.shared.errors import CheckpointError
+from geovla_jax.checkpoints import openvla
 from openvla_checkpoint import expected_vlm_leaves, write_openvla_dir
 from tiny_slim import cli_flags, slim_tiny_config
 
@@ -50,7 +51,7 @@ def _vlm(flat):
 
 
 def _observation(config, b=2, seed=0):
-    from geovla_jax import geometry
+    from geovla_jax.shared import geometry
     rng = np.random.default_rng(seed)
     size = config.model.vlm.image_size
     cam = np.asarray(geometry.look_at((0.0, -0.8, 0.9), (0.0, 0.0, 0.0)))
@@ -80,7 +81,7 @@ def test_finetune_starts_from_the_checkpoint_freezes_resumes_over_it_and_serves_
     want = expected_vlm_leaves(tensors, openvla.read_vlm_config(str(dir_)))
 
     frozen = lambda checkpoint, steps: _config(checkpoint, steps, global_batch=4, freeze_vision=True)  # noqa: E731
-    train_loop.train(frozen(dir_, 0), str(work), progress=False)
+    loop.train(frozen(dir_, 0), str(work), progress=False)
     step, saved_config, start = _saved_params(work)
     assert step == 0
     got = _vlm(start)
@@ -88,7 +89,7 @@ def test_finetune_starts_from_the_checkpoint_freezes_resumes_over_it_and_serves_
     for k, v in want.items():
         np.testing.assert_array_equal(got[k], v.astype(np.float32), err_msg=k)
     # The rest is the same fresh init a run without the checkpoint gets (same seed).
-    train_loop.train(frozen("none", 0), str(scratch), progress=False)
+    loop.train(frozen("none", 0), str(scratch), progress=False)
     _, _, fresh = _saved_params(scratch)
     others = [k for k in fresh if not k.startswith("params/vlm/")]
     assert others and all(np.array_equal(fresh[k], start[k]) for k in others)
@@ -97,7 +98,7 @@ def test_finetune_starts_from_the_checkpoint_freezes_resumes_over_it_and_serves_
 
     shutil.rmtree(dir_)   # resuming and serving need nothing from it
     config = frozen(dir_, 2)
-    train_loop.train(config, str(work), progress=False)
+    loop.train(config, str(work), progress=False)
     step, _, after = _saved_params(work)
     assert step == 2
     for k in after:
@@ -107,7 +108,7 @@ def test_finetune_starts_from_the_checkpoint_freezes_resumes_over_it_and_serves_
         assert not np.array_equal(after[k], start[k]), k                    # trained from them
 
     from geovla_jax.data import tokenizer
-    from geovla_jax.policy import GeoVLAPolicy
+    from geovla_jax.serving.policy import GeoVLAPolicy
     policy = GeoVLAPolicy.load(str(work))
     original = tokenizer.make_tokenizer(str(src / "tokenizer.model"), prompt_template=config.data.prompt_template)
     obs = _observation(policy.config)
@@ -133,7 +134,7 @@ def test_a_tensor_of_the_wrong_shape_fails_before_anything_compiles_naming_tenso
     jax.monitoring.register_event_duration_secs_listener(
         lambda event, *_args, **_kw: compiles.append(event) if event.startswith("/jax/core/compile") else None)
     with pytest.raises(CheckpointError) as err:
-        train_loop.train(_config(bad, steps=1), str(tmp_path / "w"), progress=False)
+        loop.train(_config(bad, steps=1), str(tmp_path / "w"), progress=False)
     message = str(err.value)
     assert name in message and fname in message and "(127, 64)" in message and "(128, 64)" in message
     assert compiles == []
@@ -166,10 +167,10 @@ def test_eight_device_fsdp_run_places_every_shard_from_the_file_then_finetunes(o
 def test_the_sharded_loader_gives_each_device_exactly_its_slice(openvla_dir):
     """In process on this host's devices: every addressable shard equals the slice of the file's tensor its
     index names (on one CPU device the slice is the whole tensor; the 8-device run above covers real shards)."""
-    from geovla_jax import parallel
+    from geovla_jax.shared import parallel
     from geovla_jax.data.synthetic import synthetic_batch
-    from geovla_jax.training import Trainer
-    from geovla_jax.weights import sharded
+    from geovla_jax.training.step import Trainer
+    from geovla_jax.checkpoints import sharded
     src, tensors = openvla_dir
     config = _config(src, steps=0, global_batch=4)
     vlm = openvla.read_vlm_config(str(src))

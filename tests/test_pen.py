@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from geovla_jax import geometry
+from geovla_jax.shared import geometry
 from geovla_jax.models.pen import PEN, make_point_encoder, masked_adaptive_max_pool
 
 

@@ -30,7 +30,7 @@ def _observation(b=3, size=32, seed=0):
 def saved(tmp_path_factory, tiny_config, tiny_model):
     """(checkpoint dir, saved TrainState) of the session's tiny model, as train.py writes it."""
     from geovla_jax import checkpoints
-    from geovla_jax.training import TrainState, make_optimizer
+    from geovla_jax.training.step import TrainState, make_optimizer
 
     params = tiny_model[1]
     zero = jnp.zeros((), jnp.int32)
@@ -48,12 +48,12 @@ def saved(tmp_path_factory, tiny_config, tiny_model):
 
 @pytest.fixture(scope="module")
 def policy(saved):
-    from geovla_jax.policy import GeoVLAPolicy
+    from geovla_jax.serving.policy import GeoVLAPolicy
     return GeoVLAPolicy.load(saved[0])
 
 
 def test_load_restores_exactly_the_saved_params_and_statistics(saved, policy):
-    from geovla_jax.models.inference_form import inference_params
+    from geovla_jax.serving.inference_form import inference_params
 
     _, state = saved
     expected = inference_params(policy.config, state.params)   # the policy keeps the inference form
@@ -70,10 +70,10 @@ def reference(tiny_config, tiny_model):
     """reference(dtype) -> the training form's `act` on the trained float32 params: scanned, remat'd
     layers, unfused projections, an explicit key mask, a fori DDIM loop (the policy's path before its
     inference form), fed the batch `_act_device` builds; jitted (inputs, key) -> raw actions."""
-    from geovla_jax import transforms
+    from geovla_jax.shared import transforms
     from geovla_jax.data import normalization
     from geovla_jax.models.geovla import GeoVLA, inference_modes, sample_actions
-    from geovla_jax.policy import OBSERVATION_KEYS
+    from geovla_jax.serving.policy import OBSERVATION_KEYS
 
     stats = normalization.dataset_stats(STATS["demo"])
 
@@ -98,7 +98,7 @@ def reference(tiny_config, tiny_model):
 
 
 def test_inference_form_acts_like_the_training_form_with_the_same_keys(policy, reference, tiny_model):
-    from geovla_jax.policy import GeoVLAPolicy
+    from geovla_jax.serving.policy import GeoVLAPolicy
 
     _, run = reference("float32")
     obs = _observation()
@@ -113,7 +113,7 @@ def test_inference_form_acts_like_the_training_form_with_the_same_keys(policy, r
 
 
 def test_bf16_policy_casts_weights_once_and_tracks_the_bf16_training_form(reference, tiny_model):
-    from geovla_jax.policy import GeoVLAPolicy
+    from geovla_jax.serving.policy import GeoVLAPolicy
 
     config, run = reference("bfloat16")
     policy = GeoVLAPolicy(config, tiny_model[1], STATS)
@@ -184,7 +184,7 @@ def test_images_at_another_resolution_are_resized_to_the_model_size(policy):
 
 
 def test_state_vector_and_separate_ee_fields_give_the_same_actions(policy):
-    from geovla_jax.transforms import rotation_matrix
+    from geovla_jax.shared.transforms import rotation_matrix
 
     obs = _observation()
     split = {k: v for k, v in obs.items() if k != "state"}
@@ -208,7 +208,7 @@ def test_state_vector_and_separate_ee_fields_give_the_same_actions(policy):
     (lambda o: o["camera_extrinsics"].__setitem__((0, 0, 3), np.nan), "'camera_extrinsics'] has non-finite"),
 ])
 def test_bad_observations_fail_naming_the_key(policy, edit, message):
-    from geovla_jax.policy import ObservationError
+    from geovla_jax.serving.policy import ObservationError
 
     obs = _observation()
     edit(obs)
@@ -220,7 +220,7 @@ def test_bad_observations_fail_naming_the_key(policy, edit, message):
 # ---------------------------------------------------------------- execution strategies
 
 def test_open_loop_executes_k_actions_of_each_chunk_then_requeries():
-    from geovla_jax.strategies import OpenLoop
+    from geovla_jax.serving.strategies import OpenLoop
 
     chunks = [np.arange(16, dtype=np.float32)[None, :, None] * np.ones((2, 1, 7)) + 100 * i for i in range(4)]
     calls = []
@@ -243,7 +243,7 @@ def test_open_loop_executes_k_actions_of_each_chunk_then_requeries():
 
 
 def test_ensemble_weights_worked_example():
-    from geovla_jax.strategies import ensemble_weights
+    from geovla_jax.serving.strategies import ensemble_weights
 
     # Candidates: older (0, 1), older (-1, 0), newest (2, 0) -> cosines to the newest 0, -1, 1.
     cand = np.array([[[0.0, 1.0], [-1.0, 0.0], [2.0, 0.0]]])
@@ -255,7 +255,7 @@ def test_ensemble_weights_worked_example():
 
 
 def test_adaptive_ensemble_averages_this_steps_predictions_of_the_last_k_chunks():
-    from geovla_jax.strategies import AdaptiveEnsemble, ensemble_weights
+    from geovla_jax.serving.strategies import AdaptiveEnsemble, ensemble_weights
 
     rng = np.random.default_rng(0)
     chunks = [rng.normal(size=(2, 16, 7)) for _ in range(6)]
@@ -277,8 +277,8 @@ def test_adaptive_ensemble_averages_this_steps_predictions_of_the_last_k_chunks(
 
 def test_a_checkpoint_of_another_model_is_refused_naming_the_missing_params(saved, tiny_config):
     from geovla_jax import checkpoints
-    from geovla_jax.checkpoints import CheckpointError
-    from geovla_jax.checkpoints import restore_params
+    from geovla_jax.checkpoints.orbax_store import CheckpointError
+    from geovla_jax.checkpoints.orbax_store import restore_params
 
     config, _, manager, step = checkpoints.load_for_inference(saved[0])
     other = config.copy_and_resolve_references()
@@ -291,7 +291,7 @@ def test_a_checkpoint_of_another_model_is_refused_naming_the_missing_params(save
 
 
 def test_model_state_is_read_from_the_configured_observation_fields(tiny_config):
-    from geovla_jax.policy import ObservationError, model_state
+    from geovla_jax.serving.policy import ObservationError, model_state
 
     config = tiny_config.copy_and_resolve_references()
     config.model.state_dim = 5

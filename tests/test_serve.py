@@ -21,9 +21,9 @@ def _observation(b=2, size=32, seed=0):
 
 @pytest.fixture(scope="module")
 def served(tiny_config, tiny_model):
-    from geovla_jax.client import PolicyClient
-    from geovla_jax.policy import GeoVLAPolicy
-    from geovla_jax.serve import make_server
+    from geovla_jax.serving.client import PolicyClient
+    from geovla_jax.serving.policy import GeoVLAPolicy
+    from geovla_jax.serving.server import make_server
 
     policy = GeoVLAPolicy(tiny_config, tiny_model[1], STATS)
     server = make_server(policy, "127.0.0.1", 0)
@@ -53,7 +53,7 @@ def test_metadata_describes_the_served_model(served):
 
 
 def test_a_bad_observation_is_a_400_naming_the_key_and_the_server_keeps_serving(served):
-    from geovla_jax.client import ServerError
+    from geovla_jax.serving.client import ServerError
 
     _, client, _ = served
     obs = _observation()
@@ -64,7 +64,7 @@ def test_a_bad_observation_is_a_400_naming_the_key_and_the_server_keeps_serving(
 
 
 def test_npz_wire_format_round_trips_without_pickle():
-    from geovla_jax.client import decode_npz, encode_npz
+    from geovla_jax.serving.client import decode_npz, encode_npz
 
     obs = _observation()
     back = decode_npz(encode_npz(obs))

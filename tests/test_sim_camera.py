@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from geovla_jax import geometry
+from geovla_jax.shared import geometry
 from geovla_jax.sim import camera, objects
 from geovla_jax.sim import env as sim_env
 

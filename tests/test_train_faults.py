@@ -41,7 +41,7 @@ def env():
 
 def _final_params(workdir):
     from geovla_jax import checkpoints
-    from geovla_jax.checkpoints import restore_params
+    from geovla_jax.checkpoints.orbax_store import restore_params
     config, _, manager, step = checkpoints.load_for_inference(str(workdir))
     try:
         params = restore_params(manager, step, config)
@@ -58,9 +58,9 @@ def _steps_saved(workdir):
 # The in-process tests come first: they compile the slim train step into the persistent cache, which
 # the train.py subprocesses below then read instead of compiling it again.
 def test_non_finite_steps_are_skipped_counted_and_then_stop_training(tmp_path):
-    from geovla_jax import parallel
+    from geovla_jax.shared import parallel
     from geovla_jax.data.synthetic import synthetic_batch
-    from geovla_jax.training import Trainer
+    from geovla_jax.training.step import Trainer
     config = slim_tiny_config()          # the batch size of train.py's tiny runs: one shared compile
     good = synthetic_batch(config, config.train.global_batch)
     bad = dict(good, actions=np.full_like(good["actions"], np.nan))
@@ -78,7 +78,7 @@ def test_non_finite_steps_are_skipped_counted_and_then_stop_training(tmp_path):
 
 
 def test_consecutive_non_finite_steps_stop_training_with_a_checkpoint_and_a_clear_error(tmp_path):
-    from geovla_jax import train_loop as train
+    from geovla_jax.training import loop
     from geovla_jax.data.synthetic import synthetic_batches, synthetic_statistics
     config = slim_tiny_config()
     config.train.max_nonfinite = 2
@@ -86,8 +86,8 @@ def test_consecutive_non_finite_steps_stop_training_with_a_checkpoint_and_a_clea
     # NaN targets (the point map masks NaN geometry itself): the loss and gradients become NaN
     poisoned = (dict(b, actions=np.full_like(b["actions"], np.nan))
                 for b in synthetic_batches(config, config.train.global_batch))
-    with pytest.raises(train.NonFiniteError, match="2 consecutive steps"):
-        train.train(config, str(tmp_path), data=(poisoned, synthetic_statistics(config)), progress=False)
+    with pytest.raises(loop.NonFiniteError, match="2 consecutive steps"):
+        loop.train(config, str(tmp_path), data=(poisoned, synthetic_statistics(config)), progress=False)
     assert _steps_saved(tmp_path) == [2]
 
 

@@ -109,11 +109,11 @@ def _params(state):
 
 
 def test_stopping_and_resuming_gives_identical_params(tmp_path):
-    from geovla_jax import train_loop as train
-    straight, _ = train.train(_tiny(5), str(tmp_path / "a"), progress=False)
-    first, m1 = train.train(_tiny(3), str(tmp_path / "b"), progress=False)
+    from geovla_jax.training import loop
+    straight, _ = loop.train(_tiny(5), str(tmp_path / "a"), progress=False)
+    first, m1 = loop.train(_tiny(3), str(tmp_path / "b"), progress=False)
     assert m1["step"] == 3
-    resumed, m2 = train.train(_tiny(5), str(tmp_path / "b"), progress=False)
+    resumed, m2 = loop.train(_tiny(5), str(tmp_path / "b"), progress=False)
     assert m2["step"] == 5
     a, b = _params(straight), _params(resumed)
     assert a.keys() == b.keys()
@@ -128,10 +128,11 @@ def test_resuming_at_step_5000_reads_the_data_from_step_5000_only(tmp_path):
     """The loop positions its data source at the resumed step instead of replaying what was consumed."""
     import itertools
 
-    from geovla_jax import checkpoints, parallel
-    from geovla_jax import train_loop as train
+    from geovla_jax import checkpoints
+    from geovla_jax.shared import parallel
+    from geovla_jax.training import loop
     from geovla_jax.data.synthetic import synthetic_batch, synthetic_statistics
-    from geovla_jax.training import Trainer
+    from geovla_jax.training.step import Trainer
     config = _tiny(5002)
     batch = lambda step: synthetic_batch(config, config.train.global_batch, seed=step)  # noqa: E731
     trainer = Trainer(config, parallel.make_mesh(config.train.mesh), batch(0))
@@ -148,19 +149,19 @@ def test_resuming_at_step_5000_reads_the_data_from_step_5000_only(tmp_path):
             drawn.append(step)
             yield batch(step)
 
-    final, last = train.train(config, str(tmp_path), data=(source, synthetic_statistics(config)), progress=False)
+    final, last = loop.train(config, str(tmp_path), data=(source, synthetic_statistics(config)), progress=False)
     assert starts == [5000] and drawn == [5000, 5001]
     assert last["step"] == 5002 and int(final.step) == 5002
-    with pytest.raises(train.ConfigError, match="needs a function start_step"):
-        train.train(_tiny(5003), str(tmp_path), data=(iter([batch(0)]), synthetic_statistics(config)), progress=False)
+    with pytest.raises(loop.ConfigError, match="needs a function start_step"):
+        loop.train(_tiny(5003), str(tmp_path), data=(iter([batch(0)]), synthetic_statistics(config)), progress=False)
 
 
 def test_in_training_evaluation_runs_the_suite_and_logs_its_success(tmp_path):
-    from geovla_jax import train_loop as train
+    from geovla_jax.training import loop
     config = _tiny(2)
     config.train.eval_every, config.train.eval_episodes = 2, 1
     config.eval.max_steps, config.eval.batch_size = 2, 10
-    train.train(config, str(tmp_path), progress=False)
+    loop.train(config, str(tmp_path), progress=False)
     with open(tmp_path / "metrics.jsonl") as f:
         lines = [json.loads(line) for line in f]
     evals = [line for line in lines if "eval/success_rate" in line]
@@ -169,23 +170,23 @@ def test_in_training_evaluation_runs_the_suite_and_logs_its_success(tmp_path):
 
 
 def test_paper_config_fails_fast_naming_the_fields_to_set(tmp_path):
-    from geovla_jax import train_loop as train
+    from geovla_jax.training import loop
     from geovla_jax.configs import libero
     config = libero.get_config("paper")
-    with pytest.raises(train.ConfigError, match="config.model.vlm.checkpoint"):
-        train.check_config(config)
+    with pytest.raises(loop.ConfigError, match="config.model.vlm.checkpoint"):
+        loop.check_config(config)
     config.model.vlm.checkpoint = "none"
-    with pytest.raises(train.ConfigError, match="config.data.data_dir"):
-        train.check_config(config)
+    with pytest.raises(loop.ConfigError, match="config.data.data_dir"):
+        loop.check_config(config)
     config.data.data_dir = str(tmp_path / "missing")
-    with pytest.raises(train.ConfigError, match="does not exist"):
-        train.check_config(config)
+    with pytest.raises(loop.ConfigError, match="does not exist"):
+        loop.check_config(config)
 
 
 def test_frozen_vision_and_llm_stay_fixed_while_the_rest_trains():
-    from geovla_jax import parallel
+    from geovla_jax.shared import parallel
     from geovla_jax.data.synthetic import synthetic_batch
-    from geovla_jax.training import Trainer
+    from geovla_jax.training.step import Trainer
     config = slim_tiny_config()
     config.model.vlm.freeze_vision = config.model.vlm.freeze_llm = True
     config.train.global_batch = 4
@@ -209,7 +210,7 @@ def _get(tree, path):
 
 
 def test_tiny_model_loss_falls_on_a_real_rlds_dataset(tmp_path):
-    from geovla_jax import train_loop as train
+    from geovla_jax.training import loop
     from geovla_jax.data import rlds_writer
     from geovla_jax.data.toy_episodes import SIZE, make_episode
     rlds_writer.write_rlds_dataset([make_episode(i, 12) for i in range(6)], data_dir=tmp_path / "data", name="toy",
@@ -219,7 +220,7 @@ def test_tiny_model_loss_falls_on_a_real_rlds_dataset(tmp_path):
     config.data.datasets = (("toy", 1.0),)
     config.data.shuffle_buffer = 100
     config.train.ckpt_every = 1000
-    train.train(config, str(tmp_path / "work"), progress=False)
+    loop.train(config, str(tmp_path / "work"), progress=False)
     import json
     with open(tmp_path / "work" / "metrics.jsonl") as f:
         losses = [json.loads(line)["loss"] for line in f]

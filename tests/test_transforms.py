@@ -8,8 +8,8 @@ import pytest
 from reference_points import reference_points
 from scipy.spatial.transform import Rotation
 
-from geovla_jax import transforms
-from geovla_jax.errors import BatchError
+from geovla_jax.shared import transforms
+from geovla_jax.shared.errors import BatchError
 
 tf = pytest.importorskip("tensorflow")
 tnp = pytest.importorskip("tensorflow.experimental.numpy")
@@ -99,7 +99,7 @@ def test_depth_is_sampled_at_the_nearest_source_pixels_with_their_coordinates():
 
 
 def _frames(batch, height, width, seed=0):
-    from geovla_jax import geometry
+    from geovla_jax.shared import geometry
 
     rng = np.random.default_rng(seed)
     depth = rng.uniform(0.2, 2.5, (batch, height, width)).astype(np.float32)

@@ -19,7 +19,7 @@ import jax  # noqa: E402
 
 from geovla_jax.models.prismatic import PrismaticVLM, Projector, image_to_pixel_values  # noqa: E402
 from geovla_jax.models.vit import ViT  # noqa: E402
-from geovla_jax.weights import openvla  # noqa: E402
+from geovla_jax.checkpoints import openvla  # noqa: E402
 
 TOL = 1e-4
 IMG = 32

@@ -170,7 +170,7 @@ def get_config(arg: str = "paper") -> ml_collections.ConfigDict:
     m.cfg_scale = 1.5                 # classifier-free guidance scale at inference
     m.compute_dtype = "float32" if tiny else "bfloat16"   # params stay float32
     m.attention = "auto"              # attention kernel: xla | cudnn (fused flash, GPU bf16) | auto (cudnn where it applies)
-    m.inference = ml_collections.ConfigDict(dict(   # the policy's form of the model (models/inference_form.py)
+    m.inference = ml_collections.ConfigDict(dict(   # the policy's form of the model (serving/inference_form.py)
         param_dtype="",               # weight matrices cast once to this ("" = compute_dtype); vectors, ε head, router stay fp32
         scan_layers=False,            # False: VLM layers unrolled (no per-layer weight slicing of a scan)
         fuse_projections=True,        # one matmul for q|k|v, gate|up and the two experts' FFNs

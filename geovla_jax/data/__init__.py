@@ -1,11 +1,11 @@
-"""Input data: RLDS/TFDS datasets -> model batches (geovla_jax/batch.py contract).
+"""Input data: RLDS/TFDS datasets -> model batches (geovla_jax/shared/batch.py contract).
 
   pipeline       make_train_iterator, load_or_compute_statistics, data_state / check_data_state,
                  to_global_array (the trainer's API)
   order          the data order as a pure function of (seed, step): shares by frames, file order, blocks
   tfds_dir       a prepared TFDS dataset directory through tf.io.gfile (local, gs://, ...)
   rlds           one dataset -> frames (feature maps, the reader of an order, per-frame decoding through
-                 geovla_jax/transforms.py, the policy's own transforms)
+                 geovla_jax/shared/transforms.py, the policy's own transforms)
   normalization  actions <-> [-1, 1] from dataset statistics (the policy un-normalises with it)
   tokenizer      instruction -> prompt ids (Llama SentencePiece or bytes)
   rlds_writer    episodes -> a TFDS dataset in the geovla RLDS format (used by sim.generate)

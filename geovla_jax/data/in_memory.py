@@ -4,7 +4,7 @@ Why: the accelerator hosts cannot run TensorFlow, and an ablation study trains m
 demonstrations the MJX expert just produced. This source reads the same episode layout the RLDS
 writer takes (`{"steps": {"observation": {...}, "action": [L, 7], "language_instruction": str}}`),
 resolves roles through the same `config.data.features` paths as `rlds.RLDSSource`, and yields the
-tf.data pipeline's batch form (batch.py) through the same transforms (geovla_jax/transforms.py: resize,
+tf.data pipeline's batch form (batch.py) through the same transforms (geovla_jax/shared/transforms.py: resize,
 depth sampling, rotation, action chunks; data/normalization.py): the same batches, prompts and
 statistics. Sampling differs on purpose: each epoch is a seeded permutation of all frames
 (a perfect shuffle instead of a block shuffle), and each process takes its rows of the global batch,
@@ -22,7 +22,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from geovla_jax import transforms
+from geovla_jax.shared import transforms
 from geovla_jax.data import normalization, rlds
 from geovla_jax.data.rlds import DatasetError
 
@@ -201,8 +201,9 @@ def _flatten(tree, prefix=""):
 
 
 def save_episodes(path: str, episodes) -> int:
-    """Write episodes (nested dicts of arrays/strings/numbers) to one .npz; returns how many."""
-    import os
+    """Write episodes (nested dicts of arrays/strings/numbers) to one .npz; returns how many. Atomic: a
+    study killed mid-write leaves no torn file."""
+    from geovla_jax.shared import files
 
     arrays, count = {}, 0
     for e, episode in enumerate(episodes):
@@ -212,9 +213,7 @@ def save_episodes(path: str, episodes) -> int:
                 raise ValueError(f"episode {e}: {key} is not a plain array (dtype object)")
             arrays[f"{e}:{key}"] = value
         count += 1
-    tmp = f"{path}.tmp{os.getpid()}.npz"
-    np.savez(tmp, **arrays)
-    os.replace(tmp, path)   # a study killed mid-write never leaves a torn file behind
+    files.atomic_write(path, lambda tmp: np.savez(tmp, **arrays), suffix=".npz")
     return count
 
 

@@ -26,9 +26,9 @@ import os
 
 import numpy as np
 
-from geovla_jax import transforms
+from geovla_jax.shared import transforms
 from geovla_jax.data import normalization, order, tokenizer
-from geovla_jax.errors import DataOrderError  # noqa: F401  (re-exported)
+from geovla_jax.shared.errors import DataOrderError  # noqa: F401  (re-exported)
 
 log = logging.getLogger(__name__)
 STATS_FILE = "geovla_statistics.json"

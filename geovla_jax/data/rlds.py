@@ -21,7 +21,7 @@ import re
 
 import numpy as np
 
-from geovla_jax import transforms
+from geovla_jax.shared import transforms
 from geovla_jax.data import tfds_dir
 from geovla_jax.data.tfds_dir import DatasetError
 

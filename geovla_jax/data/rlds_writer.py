@@ -38,7 +38,7 @@ from typing import Iterable, Mapping
 
 import numpy as np
 
-from geovla_jax.errors import EpisodeFormatError  # noqa: F401  (re-exported)
+from geovla_jax.shared.errors import EpisodeFormatError  # noqa: F401  (re-exported)
 
 STATE_DIM = 8
 ACTION_DIM = 7

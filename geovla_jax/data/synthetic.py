@@ -1,4 +1,4 @@
-"""Synthetic batches of the batch form (geovla_jax/batch.py), for tests and GPU benchmarks.
+"""Synthetic batches of the batch form (geovla_jax/shared/batch.py), for tests and GPU benchmarks.
 
 The accelerator machine has no TensorFlow, so benchmarks there draw from this source. Each row is a
 tilted plane (with holes) in front of a camera, and the end-effector at a random offset from its
@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from geovla_jax import transforms
+from geovla_jax.shared import transforms
 
 SAMPLER = "synthetic/seed-step/v2"     # batch of step s = synthetic_batch(seed=(seed, *stream, s))
 PLANE_DEPTH = 0.6                      # metres from the camera to the plane along the optical axis

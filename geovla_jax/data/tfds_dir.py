@@ -17,7 +17,7 @@ import hashlib
 import json
 import re
 
-from geovla_jax.errors import DatasetError  # noqa: F401  (re-exported)
+from geovla_jax.shared.errors import DatasetError  # noqa: F401  (re-exported)
 
 _VERSION = re.compile(r"^\d+\.\d+\.\d+$")
 INFO, FEATURES = "dataset_info.json", "features.json"
@@ -51,21 +51,18 @@ def read_text(path: str) -> str:
 
 
 def write_text_atomic(path: str, text: str) -> None:
-    """Write via a temporary name and rename, so readers never see a torn file (local or gfile)."""
-    import os
-
+    """`text` into `path` (local or remote) through tf.io.gfile, via a temporary name and a rename."""
     import tensorflow as tf
 
-    tf.io.gfile.makedirs(path.rsplit("/", 1)[0] if "/" in path else ".")
-    tmp = f"{path}.tmp{os.getpid()}"
-    try:
-        with tf.io.gfile.GFile(tmp, "w") as f:
-            f.write(text)
-        tf.io.gfile.rename(tmp, path, overwrite=True)
-    except Exception:
-        if tf.io.gfile.exists(tmp):
-            tf.io.gfile.remove(tmp)
-        raise
+    from geovla_jax.shared import files
+
+    class GFileFs:
+        makedirs = staticmethod(tf.io.gfile.makedirs)
+        exists = staticmethod(tf.io.gfile.exists)
+        remove = staticmethod(tf.io.gfile.remove)
+        rename = staticmethod(lambda src, dst: tf.io.gfile.rename(src, dst, overwrite=True))
+
+    files.write_text(path, text, fs=GFileFs, open_fn=tf.io.gfile.GFile)
 
 
 def _listing(path: str):

@@ -70,7 +70,7 @@ def dot_product_attention(q, k, v, *, mask=None, is_causal=False, kv_lengths=Non
 class Attention(nn.Module):
     """Multi-head attention; queries from `x`, keys/values from `context` (self-attention if None).
 
-    fused: the inference form (models/inference_form.py), whose q|k|v (self-attention) or k|v
+    fused: the inference form (serving/inference_form.py), whose q|k|v (self-attention) or k|v
     (cross-attention) kernels are concatenated into one `qkv` / `kv` matmul.
     """
 

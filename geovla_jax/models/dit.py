@@ -41,7 +41,7 @@ def timestep_embedding(t, dim: int, max_period: float = 10000.0):
 class MoeFfn(nn.Module):
     """FFN mixture: routing 'static' (weights given), 'dynamic' (learned top-k router) or 'none'.
 
-    fused: the inference form (models/inference_form.py): the experts' fc1 kernels are one [W, E*hidden]
+    fused: the inference form (serving/inference_form.py): the experts' fc1 kernels are one [W, E*hidden]
     matmul, and their fc2 kernels one [E*hidden, W] matmul over the gate-scaled hidden units, which
     computes sum_e g_e * expert_e(h) in two matmuls instead of 2E plus a stack and a contraction.
     """

@@ -11,15 +11,14 @@ import jax
 import jax.numpy as jnp
 import flax.linen as nn
 
-from geovla_jax import diffusion
-from geovla_jax.models import inference_form
+from geovla_jax.models import diffusion
 from geovla_jax.models.dit import ActionExpert, MODE_FULL, MODE_GEO_ONLY, MODE_NAMES, MODE_VL_ONLY
 from geovla_jax.models.pen import make_point_encoder
 from geovla_jax.models.prismatic import PrismaticVLM, image_to_pixel_values
 
 class GeoVLA(nn.Module):
     """config: config.model. Its `attention` field picks the attention kernel of every block; `fused`
-    (set only by models/inference_form.inference_config) selects the inference form's fused params."""
+    (set only by serving/inference_form.inference_config) selects the inference form's fused params."""
     config: object
 
     def setup(self):
@@ -151,8 +150,7 @@ def actions_from_features(model: GeoVLA, params, f_vl, f_geo, modes, rng, config
         return unc + cfg_scale * (cond - unc)
 
     x_T = jax.random.normal(rng, (b, m.chunk, m.action_dim), jnp.float32)
-    loop = inference_form.setting(m, "ddim_loop")
-    return jnp.clip(diffusion.ddim_sample(eps_fn, x_T, sched, num_steps, loop=loop), -1.0, 1.0)
+    return jnp.clip(diffusion.ddim_sample(eps_fn, x_T, sched, num_steps, loop=m.inference.ddim_loop), -1.0, 1.0)
 
 
 def init_params(model: GeoVLA, config, rng, batch):
@@ -167,7 +165,7 @@ def init_params(model: GeoVLA, config, rng, batch):
 
 def abstract_params(config):
     """Shapes/dtypes of the params pytree ({'params': ...}) of `config`, without allocating or compiling."""
-    from geovla_jax.batch import model_input_shapes
+    from geovla_jax.shared.batch import model_input_shapes
 
     model = GeoVLA(config.model)
     batch = {k: jax.ShapeDtypeStruct(s, d) for k, (s, d) in model_input_shapes(config, 1).items()}

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import flax.linen as nn
 import ml_collections
 
-from geovla_jax import parallel
+from geovla_jax.shared import parallel
 from geovla_jax.models.attention import dot_product_attention
 from geovla_jax.models.layer_stack import BlockStack
 from geovla_jax.models.rope import apply_rotary, rope_1d_angles
@@ -36,7 +36,7 @@ class LlamaBlock(nn.Module):
     """x + attn(norm x); x + swiglu(norm x). x [B, S, D]; causal attention over keys allowed by `key_mask`
     [B, 1, 1, S] bool (True = may attend), or by `kv_lengths` [B] int (keys < length, right padding).
 
-    fused: the inference form (models/inference_form.py): q|k|v and gate|up are one matmul each.
+    fused: the inference form (serving/inference_form.py): q|k|v and gate|up are one matmul each.
     """
     width: int
     heads: int

@@ -34,7 +34,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from geovla_jax import geometry
+from geovla_jax.shared import geometry
 
 LIGHT_DIR = np.array([0.35, 0.25, 1.0]) / np.linalg.norm([0.35, 0.25, 1.0])
 AMBIENT = 0.4

@@ -25,7 +25,7 @@ import time
 import jax
 import numpy as np
 
-from geovla_jax.evaluation import write_json
+from geovla_jax.shared.files import write_json
 from geovla_jax.sim import env as sim_env
 from geovla_jax.sim import expert, suites
 

@@ -32,9 +32,9 @@ def main():
                                    num_processes=args.num_processes, process_id=args.process_id)
     import numpy as np
     from jax.experimental import multihost_utils
-    from geovla_jax import parallel
+    from geovla_jax.shared import parallel
     from geovla_jax.data.synthetic import synthetic_batch
-    from geovla_jax.training import Trainer
+    from geovla_jax.training.step import Trainer
     from tiny_slim import slim_tiny_config   # tests/ is on PYTHONPATH (the launching test sets it)
 
     config = slim_tiny_config()                  # these steps compile five times across processes

@@ -260,7 +260,7 @@ def model_inputs(batch, config, xp=None) -> dict:
     """
     missing = [k for k in GEOMETRY_KEYS if k not in batch]
     if missing:
-        from geovla_jax.errors import BatchError
+        from geovla_jax.shared.errors import BatchError
 
         raise BatchError(f"batch is missing {missing} (the geometry fields of batch.py); it has {sorted(batch)}")
     d = config.data

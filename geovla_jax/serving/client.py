@@ -1,4 +1,4 @@
-"""Client of the policy server (`python -m geovla_jax.serve`), and the wire format both sides share.
+"""Client of the policy server (`python -m geovla_jax.serving.server`), and the wire format both sides share.
 
 Wire format: HTTP POST `/act` whose body is an `.npz` archive of the observation (the keys of
 `GeoVLAPolicy.act`; `instruction` as a numpy unicode array, optional int `seed`); the reply is an `.npz`

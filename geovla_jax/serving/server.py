@@ -1,6 +1,6 @@
 """Serve a trained policy to a real robot over HTTP (stdlib server, `.npz` payloads; see client.py).
 
-    python -m geovla_jax.serve --checkpoint=runs/demo [--host=127.0.0.1] [--port=8000]
+    python -m geovla_jax.serving.server --checkpoint=runs/demo [--host=127.0.0.1] [--port=8000]
 
 Binds 127.0.0.1 unless --host says otherwise (the server runs whatever observations it is sent, so
 expose it only on a trusted network). Requests are answered one at a time (the policy holds one
@@ -17,7 +17,7 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 import numpy as np
 from absl import app, flags
 
-from geovla_jax.client import decode_npz, encode_npz
+from geovla_jax.serving.client import decode_npz, encode_npz
 
 log = logging.getLogger(__name__)
 MAX_BODY = 256 * 2**20          # bytes; a 224 px RGB-D batch of 64 is ~50 MB
@@ -32,7 +32,7 @@ def metadata(policy) -> dict:
 
 def make_server(policy, host: str = "127.0.0.1", port: int = 8000) -> ThreadingHTTPServer:
     """An HTTP server bound to (host, port) (port 0 = any free port) answering /act and /metadata."""
-    from geovla_jax.policy import ObservationError
+    from geovla_jax.serving.policy import ObservationError
 
     lock = threading.Lock()
     info = json.dumps(metadata(policy)).encode()
@@ -89,7 +89,7 @@ def main(argv):
     del argv
     if not _CHECKPOINT.value:
         raise app.UsageError("--checkpoint=DIR is required")
-    from geovla_jax.policy import GeoVLAPolicy
+    from geovla_jax.serving.policy import GeoVLAPolicy
 
     policy = GeoVLAPolicy.load(_CHECKPOINT.value)
     server = make_server(policy, _HOST.value, _PORT.value)

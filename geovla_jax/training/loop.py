@@ -25,7 +25,7 @@ import os
 import signal
 import time
 
-from geovla_jax.errors import ConfigError, DataOrderError, NonFiniteError  # noqa: F401  (re-exported)
+from geovla_jax.shared.errors import ConfigError, DataOrderError, NonFiniteError  # noqa: F401  (re-exported)
 
 # Fields of config.model.vlm that an OpenVLA checkpoint's config.json decides.
 VLM_ARCHITECTURE = ("image_size", "dino", "siglip", "llm", "projector_hidden")
@@ -108,7 +108,7 @@ def make_eval_hook(config, stats, tokenizer=None):
     if not config.train.eval_every or jax.process_index() != 0:
         return None
     from geovla_jax import evaluation
-    from geovla_jax.policy import GeoVLAPolicy
+    from geovla_jax.serving.policy import GeoVLAPolicy
 
     e = config.eval
 
@@ -155,10 +155,12 @@ def train(config, workdir: str, stop: StopSignal | None = None, progress: bool =
     import jax
     from tqdm import tqdm
 
-    from geovla_jax import checkpoints, flops, parallel
+    from geovla_jax import checkpoints
+    from geovla_jax.training import flops
+    from geovla_jax.shared import parallel
     from geovla_jax.data import pipeline
-    from geovla_jax.policy import checkpoint_tokenizer
-    from geovla_jax.training import Trainer
+    from geovla_jax.checkpoints import checkpoint_tokenizer
+    from geovla_jax.training.step import Trainer
 
     parallel.initialize_distributed()
     ckpt = checkpoints.Checkpointer(workdir, config)
@@ -172,7 +174,7 @@ def train(config, workdir: str, stop: StopSignal | None = None, progress: bool =
         check_config(config)
         assets = {}
         if config.model.vlm.checkpoint not in ("", "none"):
-            from geovla_jax.weights import openvla
+            from geovla_jax.checkpoints import openvla
             config = with_vlm_architecture(config, openvla.read_vlm_config(config.model.vlm.checkpoint),
                                            config.model.vlm.checkpoint)
             openvla.check_files(config.model.vlm.checkpoint, config.model.vlm)   # headers only, before any compile
@@ -192,7 +194,7 @@ def train(config, workdir: str, stop: StopSignal | None = None, progress: bool =
     else:
         vlm_params = None
         if config.model.vlm.checkpoint not in ("", "none"):
-            from geovla_jax.weights import sharded
+            from geovla_jax.checkpoints import sharded
             vlm_params = sharded.load_sharded(config.model.vlm.checkpoint, config.model.vlm, trainer.abstract_vlm,
                                               trainer.state_sharding.params["params"]["vlm"])
         state = trainer.init_state(config.seed, vlm_params)

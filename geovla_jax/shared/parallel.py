@@ -17,7 +17,7 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-from geovla_jax.errors import MeshError  # noqa: F401  (re-exported: parallel.MeshError)
+from geovla_jax.shared.errors import MeshError  # noqa: F401  (re-exported: parallel.MeshError)
 
 BATCH_AXES = ("data", "fsdp")
 

@@ -1,13 +1,13 @@
 """Camera geometry: pinhole intrinsics, look-at extrinsics, projection, and the full-resolution point map.
 
-Conventions (DESIGN §5, and the one point-map definition): geovla_jax/transforms.py.
+Conventions (DESIGN §5, and the one point-map definition): geovla_jax/shared/transforms.py.
 """
 
 from __future__ import annotations
 
 import jax.numpy as jnp
 
-from geovla_jax import transforms
+from geovla_jax.shared import transforms
 
 DEFAULT_FAR_CLIP = 3.0  # metres; depth beyond this is treated as no return
 

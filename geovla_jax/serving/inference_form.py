@@ -23,18 +23,12 @@ import jax.numpy as jnp
 from geovla_jax.models.dit import expert_names
 from geovla_jax.models.layer_stack import unstack_layers
 
-DEFAULTS = dict(param_dtype="", scan_layers=False, fuse_projections=True, ddim_loop="unrolled")
 FLOAT32_MODULES = ("head", "router")   # under action_expert: the ε head; the dynamic router
 FLOAT32_LEAVES = ("bias", "scale")     # biases, norm and LayerScale scales
 
 
-def setting(model_config, name: str):
-    """config.model.inference.<name>, or its default for configs saved before the field existed."""
-    return model_config.get("inference", {}).get(name, DEFAULTS[name])
-
-
 def inference_dtype(config):
-    return jnp.dtype(setting(config.model, "param_dtype") or config.model.compute_dtype)
+    return jnp.dtype(config.model.inference.param_dtype or config.model.compute_dtype)
 
 
 def inference_config(config):
@@ -42,9 +36,9 @@ def inference_config(config):
     c = config.copy_and_resolve_references()
     with c.unlocked():
         # a stack can be unrolled from trained scanned params, not the reverse
-        c.model.vlm.scan_layers = bool(setting(c.model, "scan_layers")) and c.model.vlm.get("scan_layers", True)
+        c.model.vlm.scan_layers = c.model.inference.scan_layers and c.model.vlm.scan_layers
         c.model.vlm.remat = False
-        c.model.fused = bool(setting(c.model, "fuse_projections"))
+        c.model.fused = bool(c.model.inference.fuse_projections)
     return c
 
 
@@ -87,6 +81,6 @@ def inference_params(config, params):
     c = inference_config(config)
     dtype = inference_dtype(config)
     tree = jax.tree_util.tree_map_with_path(lambda p, x: _cast(p, x, dtype), params)
-    if config.model.vlm.get("scan_layers", True) and not c.model.vlm.scan_layers:
+    if config.model.vlm.scan_layers and not c.model.vlm.scan_layers:
         tree = unstack_layers(tree)
     return fuse_projections(tree) if c.model.fused else tree

@@ -22,10 +22,10 @@ from typing import NamedTuple, Optional
 import ml_collections
 import numpy as np
 
-from geovla_jax.errors import CheckpointError  # one class for OpenVLA and GeoVLA checkpoints
+from geovla_jax.shared.errors import CheckpointError  # one class for OpenVLA and GeoVLA checkpoints
 from geovla_jax.models.layer_stack import unstack_layers
 from geovla_jax.models.vit import feature_depth, num_patches
-from geovla_jax.weights import safetensors_io
+from geovla_jax.checkpoints import safetensors_io
 
 INDEX_FILE = "model.safetensors.index.json"
 SINGLE_FILE = "model.safetensors"

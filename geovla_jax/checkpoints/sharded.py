@@ -23,8 +23,8 @@ import time
 import jax
 import numpy as np
 
-from geovla_jax.errors import CheckpointError
-from geovla_jax.weights import openvla, safetensors_io
+from geovla_jax.shared.errors import CheckpointError
+from geovla_jax.checkpoints import openvla, safetensors_io
 
 log = logging.getLogger(__name__)
 

@@ -34,7 +34,7 @@ class EpisodeFormatError(GeoVLAError, ValueError):
 
 
 class BatchError(GeoVLAError, ValueError):
-    """A batch does not match the contract of geovla_jax.batch; the message names the key at fault."""
+    """A batch does not match the contract of geovla_jax.shared.batch; the message names the key at fault."""
 
 
 class ObservationError(GeoVLAError, ValueError):

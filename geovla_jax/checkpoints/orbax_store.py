@@ -15,8 +15,6 @@ Saving is asynchronous: training continues while arrays are written.
 
 from __future__ import annotations
 
-import base64
-import hashlib
 import json
 import logging
 import os
@@ -26,10 +24,9 @@ import ml_collections
 import orbax.checkpoint as ocp
 from etils import epath
 
-from geovla_jax.errors import CheckpointError
+from geovla_jax.shared.errors import CheckpointError
 
 ITEMS = ("state", "stats", "config", "assets", "data")
-TOKENIZER_ASSET = "tokenizer.model"
 
 
 def _manager(directory: str, config=None, read_only: bool = False) -> ocp.CheckpointManager:
@@ -79,32 +76,6 @@ def _tuples(x):
     if isinstance(x, list):
         return tuple(_tuples(v) for v in x)
     return x
-
-
-# ---------------------------------------------------------------- assets
-
-def file_asset(path: str) -> dict:
-    """A small file as a JSON asset (base64 bytes and their sha256)."""
-    with open(path, "rb") as f:
-        raw = f.read()
-    return {"base64": base64.b64encode(raw).decode("ascii"), "sha256": hashlib.sha256(raw).hexdigest(),
-            "source": os.path.abspath(path)}
-
-
-def asset_bytes(asset: dict, name: str = "asset") -> bytes:
-    raw = base64.b64decode(asset["base64"])
-    if hashlib.sha256(raw).hexdigest() != asset.get("sha256"):
-        raise CheckpointError(f"checkpoint asset {name!r} is corrupt (sha256 mismatch)")
-    return raw
-
-
-def tokenizer_assets(vlm_config) -> dict:
-    """{'tokenizer.model': asset} when the VLM's checkpoint dir has a SentencePiece model, else {}."""
-    checkpoint = str(vlm_config.get("checkpoint", "") or "")
-    path = os.path.join(checkpoint, TOKENIZER_ASSET)
-    if checkpoint.lower() in ("", "none") or not os.path.isfile(path):
-        return {}
-    return {TOKENIZER_ASSET: file_asset(path)}
 
 
 # ---------------------------------------------------------------- training

@@ -1,7 +1,7 @@
 """GeoVLA as a policy: raw RGB-D observations in, un-normalised [B, 16, 7] action chunks out.
 
 Everything between the host's arrays and the actions is one `jax.jit` function per batch shape: the
-training data's own transforms (geovla_jax/transforms.py: `raw_inputs` resizes the image, samples depth
+training data's own transforms (geovla_jax/shared/transforms.py: `raw_inputs` resizes the image, samples depth
 at the PEN's grid, turns the rotation into a matrix; `model_inputs` makes the point map, as the train
 step does) -> VLM + PEN -> DDIM (10 steps) with classifier-free guidance (1.5) -> un-normalisation with
 the dataset statistics. Only the prompt is tokenized on the host (strings cannot enter a jit).
@@ -22,7 +22,7 @@ Observation dict of `act` (batched numpy arrays, B rows):
                                            default: config.data.features.model_state read from the keys above
 
 How chunks become one action per control step (open loop, CogACT's adaptive ensemble) is the
-evaluation's business: geovla_jax/strategies.py.
+evaluation's business: geovla_jax/serving/strategies.py.
 """
 
 from __future__ import annotations
@@ -34,10 +34,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from geovla_jax import transforms
+from geovla_jax.shared import transforms
 from geovla_jax.data import normalization
-from geovla_jax.errors import ObservationError  # noqa: F401  (re-exported: policy.ObservationError)
-from geovla_jax.models import inference_form
+from geovla_jax.shared.errors import ObservationError  # noqa: F401  (re-exported: policy.ObservationError)
+from geovla_jax.serving import inference_form
 from geovla_jax.models.geovla import GeoVLA, sample_actions
 
 log = logging.getLogger(__name__)
@@ -139,17 +139,6 @@ def model_state(obs, config) -> np.ndarray:
     return state
 
 
-def checkpoint_tokenizer(config, assets: dict):
-    """The prompt tokenizer of a saved run: its stored SentencePiece model, else what the config names
-    (bytes for random-init VLMs; the OpenVLA dir for checkpoints written before tokenizers were stored)."""
-    from geovla_jax import checkpoints
-    from geovla_jax.data import tokenizer
-
-    asset = assets.get(checkpoints.TOKENIZER_ASSET)
-    proto = checkpoints.asset_bytes(asset, checkpoints.TOKENIZER_ASSET) if asset else None
-    return tokenizer.make_tokenizer(config.model.vlm, prompt_template=config.data.prompt_template, model_proto=proto)
-
-
 class GeoVLAPolicy:
     """A trained GeoVLA with its statistics and tokenizer; `act(obs)` -> raw actions [B, T, 7]."""
 
@@ -191,7 +180,7 @@ class GeoVLAPolicy:
             manager.close()
         log.info("loaded step %d from %s", step, checkpoint_dir)
         if kwargs.get("tokenizer") is None:
-            kwargs["tokenizer"] = checkpoint_tokenizer(config, assets)
+            kwargs["tokenizer"] = checkpoints.checkpoint_tokenizer(config, assets)
         return cls(config, params, stats, **kwargs)
 
     # ---- acting ----

@@ -10,7 +10,6 @@ An episode succeeds when the suite's goal predicates hold at any control step be
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import time
@@ -19,7 +18,8 @@ from typing import Callable
 import jax
 import numpy as np
 
-from geovla_jax.strategies import OpenLoop, action_block
+from geovla_jax.serving.strategies import OpenLoop, action_block
+from geovla_jax.shared.files import write_json, write_text
 from geovla_jax.sim import suites, variations
 
 log = logging.getLogger(__name__)
@@ -229,23 +229,11 @@ def comparison_table(named: dict, title: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_json(path: str, value) -> str:
-    """Write JSON through a temporary name and a rename: a run killed mid-write never leaves a torn file
-    (sweeps that resume read these files to decide what is finished)."""
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "w") as f:
-        json.dump(value, f, indent=1)
-    os.replace(tmp, path)
-    return path
-
-
 def write_report(out_dir: str, name: str, payload: dict, markdown: str) -> tuple[str, str]:
     """`<out_dir>/<name>.json` and `<name>.md`; returns both paths."""
     json_path, md_path = os.path.join(out_dir, f"{name}.json"), os.path.join(out_dir, f"{name}.md")
     write_json(json_path, payload)
-    with open(md_path, "w") as f:
-        f.write(markdown)
+    write_text(md_path, markdown)
     return json_path, md_path
 
 

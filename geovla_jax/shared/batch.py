@@ -36,7 +36,7 @@ from typing import Mapping
 
 import numpy as np
 
-from geovla_jax.errors import BatchError  # noqa: F401  (re-exported)
+from geovla_jax.shared.errors import BatchError  # noqa: F401  (re-exported)
 
 
 def _shared(config, batch_size: int, with_actions: bool) -> dict:

@@ -1,7 +1,7 @@
 """Train state, optimizer and the sharded train step (DESIGN §3).
 
 The step is one `jax.jit` with explicit in/out shardings and a donated state (= pjit): FSDP comes
-from the parameter shardings (geovla_jax.parallel), mixed precision from the modules' compute dtype
+from the parameter shardings (geovla_jax.shared.parallel), mixed precision from the modules' compute dtype
 (bf16) over float32 master params. A step whose loss or gradients are not finite is not applied:
 the params and optimizer state pass through unchanged and a counter rises, so one bad batch cannot
 destroy a run, while a run that keeps producing them stops (see train.py).
@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from geovla_jax import parallel, transforms
+from geovla_jax.shared import parallel, transforms
 from geovla_jax.models.geovla import GeoVLA, compute_loss, init_params
 
 
