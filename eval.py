@@ -1,4 +1,4 @@
-"""Evaluate a trained GeoVLA in the batched MJX suites (DESIGN §4), or sweep one 3D variation.
+"""Evaluate a trained GeoVLA in the batched MJX suites, or sweep one 3D variation.
 
   python eval.py --checkpoint=runs/demo --suite=libero_goal --episodes_per_task=50
   python eval.py --checkpoint=DIR --variation=height        # the paper's Tables 6-9 in simulation:
@@ -20,20 +20,24 @@ import sys
 from absl import app, flags
 from ml_collections import config_flags
 
-_CONFIG = config_flags.DEFINE_config_file("config", None, "Config whose `eval` fields set the defaults.")
+_CONFIG = config_flags.DEFINE_config_file("config", None, "Config whose `eval` fields set the defaults "
+                                          "(default: the checkpoint's own config.eval).")
 _CHECKPOINT = flags.DEFINE_string("checkpoint", None, "Training work dir or its checkpoints/ dir.")
-flags.DEFINE_string("suite", "libero_spatial", "Suite (height defaults to libero_object, support to libero_spatial).")
-flags.DEFINE_integer("episodes_per_task", 50, "Episodes per task (initial state k % 50).")
+# Every setting below defaults to config.eval's field of the same name (geovla_jax/configs/libero.py):
+# one source of each default; a flag given on the command line wins.
+flags.DEFINE_string("suite", None, "Suite (default config.eval.suite; height defaults to libero_object, support "
+                    "to libero_spatial).")
+flags.DEFINE_integer("episodes_per_task", None, "Episodes per task (initial state k % 50).")
 flags.DEFINE_enum("variation", "", ["", "height", "scale", "camera", "support"], "Sweep a 3D variation.")
 flags.DEFINE_list("tasks", None, "Subset of task indices (default: all tasks of the suite).")
-flags.DEFINE_integer("batch_size", 64, "Worlds stepped together (the split that fits memory).")
-flags.DEFINE_enum("strategy", "open_loop", ["open_loop", "ensemble"], "How chunks become actions.")
-flags.DEFINE_integer("open_loop_steps", 8, "Open loop: actions executed per chunk.")
-flags.DEFINE_integer("ensemble_horizon", 16, "Adaptive ensemble: chunks averaged (K).")
-flags.DEFINE_float("ensemble_alpha", 0.1, "Adaptive ensemble: alpha of exp(alpha * cosine).")
-flags.DEFINE_integer("image_size", 0, "Camera resolution (0 = the model's image size).")
-flags.DEFINE_integer("max_steps", 0, "Control steps per episode (0 = the suite's LIBERO limit).")
-flags.DEFINE_integer("num_videos", 2, "Rollouts saved as GIF (first batch).")
+flags.DEFINE_integer("batch_size", None, "Worlds stepped together (the split that fits memory).")
+flags.DEFINE_enum("strategy", None, ["open_loop", "ensemble"], "How chunks become actions.")
+flags.DEFINE_integer("open_loop_steps", None, "Open loop: actions executed per chunk.")
+flags.DEFINE_integer("ensemble_horizon", None, "Adaptive ensemble: chunks averaged (K).")
+flags.DEFINE_float("ensemble_alpha", None, "Adaptive ensemble: alpha of exp(alpha * cosine).")
+flags.DEFINE_integer("image_size", None, "Camera resolution (0 = the model's image size).")
+flags.DEFINE_integer("max_steps", None, "Control steps per episode (0 = the suite's LIBERO limit).")
+flags.DEFINE_integer("num_videos", None, "Rollouts saved as GIF (first batch).")
 flags.DEFINE_string("out", None, "Output dir (default: <checkpoint>/eval).")
 FLAGS = flags.FLAGS
 SETTINGS = ("suite", "episodes_per_task", "batch_size", "strategy", "open_loop_steps", "ensemble_horizon",
@@ -42,14 +46,9 @@ VARIATION_SUITES = {"height": "libero_object", "support": "libero_spatial"}   # 
 
 
 def settings(config_eval) -> dict:
-    """Flag values, with config.eval filling the ones not given on the command line."""
-    out = {}
-    for name in SETTINGS:
-        value = FLAGS[name].value
-        if not FLAGS[name].present and config_eval is not None and name in config_eval:
-            value = config_eval[name]
-        out[name] = value
-    if FLAGS.variation and not FLAGS["suite"].present and FLAGS.variation in VARIATION_SUITES:
+    """config.eval's values, with the flags given on the command line winning."""
+    out = {name: FLAGS[name].value if FLAGS[name].value is not None else config_eval[name] for name in SETTINGS}
+    if FLAGS.variation and FLAGS.suite is None and FLAGS.variation in VARIATION_SUITES:
         out["suite"] = VARIATION_SUITES[FLAGS.variation]
     return out
 
@@ -62,14 +61,11 @@ def main(argv):
         raise app.UsageError("--checkpoint=DIR is required")
     from geovla_jax import evaluation
     from geovla_jax.serving.policy import GeoVLAPolicy
-    from geovla_jax.serving.strategies import make_strategy
 
     policy = GeoVLAPolicy.load(_CHECKPOINT.value)
-    config_eval = (_CONFIG.value or policy.config).get("eval")
-    s = settings(config_eval)
+    s = settings((_CONFIG.value or policy.config).eval)
     image_size = s["image_size"] or policy.config.model.vlm.image_size
-    strategy_fn = lambda: make_strategy(s["strategy"], open_loop_steps=s["open_loop_steps"],  # noqa: E731
-                                        horizon=s["ensemble_horizon"], alpha=s["ensemble_alpha"])
+    strategy_fn = evaluation.strategy_factory(s)
     out_dir = FLAGS.out or os.path.join(_CHECKPOINT.value, "eval")
     tasks = None if FLAGS.tasks is None else [int(t) for t in FLAGS.tasks]
     kwargs = dict(episodes_per_task=s["episodes_per_task"], task_ids=tasks, image_size=image_size,

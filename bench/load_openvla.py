@@ -74,8 +74,7 @@ def main():
 
     from geovla_jax.shared import parallel
     from geovla_jax.configs import libero
-    from geovla_jax.data.synthetic import synthetic_batch
-    from geovla_jax.training.step import Trainer
+    from geovla_jax.training.trainer import Trainer
     from geovla_jax.checkpoints import openvla, sharded
 
     print(common.environment())
@@ -129,7 +128,7 @@ def main():
     n = jax.device_count()
     config.train.global_batch = n
     config.train.mesh.data, config.train.mesh.fsdp = 1, n
-    trainer = Trainer(config, parallel.make_mesh(config.train.mesh), synthetic_batch(config, n))
+    trainer = Trainer(config, parallel.make_mesh(config.train.mesh))
     vlm_abstract = trainer.abstract_vlm
     leaves = jax.tree.leaves(vlm_abstract)
     param_bytes = sum(int(np.prod(x.shape)) * x.dtype.itemsize for x in leaves)

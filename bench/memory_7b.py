@@ -29,8 +29,7 @@ def main():
     import numpy as np
     from geovla_jax.configs import libero
     from geovla_jax.shared import parallel
-    from geovla_jax.shared.batch import expected_shapes
-    from geovla_jax.training.step import Trainer
+    from geovla_jax.training.trainer import Trainer
 
     config = libero.get_config(args.variant)
     config.model.vlm.checkpoint = "none"
@@ -43,16 +42,10 @@ def main():
     if len(devices) < n:
         raise SystemExit(f"need {n} devices, have {len(devices)}")
     mesh = parallel.make_mesh(config.train.mesh, devices)
-    example = {k: jax.ShapeDtypeStruct(shape, dtype)
-               for k, (shape, dtype) in expected_shapes(config, args.per_device_batch).items()}
     t0 = time.time()
-    trainer = Trainer(config, mesh, example)
+    trainer = Trainer(config, mesh)
     params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(trainer.abstract_state.params))
-    state = jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s),
-                         trainer.abstract_state, trainer.state_sharding)
-    batch = jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s),
-                         trainer.abstract_batch, trainer.batch_shardings)
-    lowered = trainer.lower(state, batch)
+    lowered = trainer.lower(trainer.abstract_state, trainer.abstract_batch)   # shapes with shardings
     t_lower = time.time() - t0
     compiled = lowered.compile()
     t_compile = time.time() - t0 - t_lower

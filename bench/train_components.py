@@ -32,7 +32,7 @@ def component_fns(config, params, batch):
     from geovla_jax.shared import transforms
     from geovla_jax.models.geovla import GeoVLA
     from geovla_jax.models.prismatic import image_to_pixel_values
-    from geovla_jax.training.step import make_optimizer, trainable_mask
+    from geovla_jax.training.optimizer import make_optimizer, trainable_mask
 
     model = GeoVLA(config.model)
     v, p = config.model.vlm, params["params"]

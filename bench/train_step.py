@@ -53,12 +53,12 @@ def measure_step(config, steps: int, profile_dir: str = ""):
     import numpy as np
     from geovla_jax.shared import parallel
     from geovla_jax.data.synthetic import synthetic_batch
-    from geovla_jax.training.step import Trainer
+    from geovla_jax.training.trainer import Trainer
 
     b = config.train.global_batch
     mesh = parallel.make_mesh(config.train.mesh, jax.devices()[:1])
     batches = [synthetic_batch(config, b, seed=i) for i in range(2)]
-    trainer = Trainer(config, mesh, batches[0])
+    trainer = Trainer(config, mesh)
     n_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(trainer.abstract_state.params))
     state = common.random_train_state(trainer)   # not trainer.init_state: that compiles the whole init
     device_batches = [trainer.global_batch(x) for x in batches]

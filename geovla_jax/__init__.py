@@ -13,7 +13,15 @@
   training     train state, step, FLOPs, and the loop (which evaluates in training, so it sits on top)
 
 The names most users want are importable from here: GeoVLAPolicy, PolicyClient, train, evaluate.
+The import paths of the flat layout before these packages (geovla_jax.policy, .geometry, .diffusion,
+.weights.openvla, .serve, .client, ...) stay importable as aliases of the modules that replaced them
+(`_ALIASES` below): the same module object, not a copy, so code written against them keeps working.
 """
+
+import importlib
+import importlib.abc
+import importlib.util
+import sys
 
 _PUBLIC = {
     "GeoVLAPolicy": ("geovla_jax.serving.policy", "GeoVLAPolicy"),
@@ -24,12 +32,58 @@ _PUBLIC = {
 __all__ = sorted(_PUBLIC)
 
 
+_ALIASES = {
+    "geovla_jax.policy": "geovla_jax.serving.policy",
+    "geovla_jax.serve": "geovla_jax.serving.server",
+    "geovla_jax.client": "geovla_jax.serving.client",
+    "geovla_jax.strategies": "geovla_jax.serving.strategies",
+    "geovla_jax.geometry": "geovla_jax.shared.geometry",
+    "geovla_jax.transforms": "geovla_jax.shared.transforms",
+    "geovla_jax.errors": "geovla_jax.shared.errors",
+    "geovla_jax.parallel": "geovla_jax.shared.parallel",
+    "geovla_jax.diffusion": "geovla_jax.models.diffusion",
+    "geovla_jax.weights": "geovla_jax.checkpoints",
+    "geovla_jax.weights.openvla": "geovla_jax.checkpoints.openvla",
+    "geovla_jax.weights.sharded": "geovla_jax.checkpoints.sharded",
+    "geovla_jax.weights.safetensors_io": "geovla_jax.checkpoints.safetensors_io",
+    "geovla_jax.train_loop": "geovla_jax.training.loop",
+}
+
+
+class _AliasLoader(importlib.abc.Loader):
+    """Loads an old path as the module that replaced it (imported once, under its new name)."""
+
+    def __init__(self, target: str):
+        self.target = target
+
+    def create_module(self, spec):
+        return importlib.import_module(self.target)
+
+    def exec_module(self, module):
+        pass   # already executed under its own name
+
+    def get_code(self, fullname):   # `python -m geovla_jax.serve` runs the target's code as __main__
+        return importlib.util.find_spec(self.target).loader.get_code(self.target)
+
+
+class _AliasFinder(importlib.abc.MetaPathFinder):
+    def find_spec(self, fullname, path=None, target=None):
+        if fullname not in _ALIASES:
+            return None
+        origin = importlib.util.find_spec(_ALIASES[fullname]).origin   # the file `python -m` names as argv[0]
+        return importlib.util.spec_from_loader(fullname, _AliasLoader(_ALIASES[fullname]), origin=origin)
+
+
+if not any(isinstance(f, _AliasFinder) for f in sys.meta_path):
+    sys.meta_path.insert(0, _AliasFinder())   # ahead of the path finder: an alias never loads a second copy
+
+
 def __getattr__(name):
     # Lazy: `import geovla_jax` stays cheap (no JAX import), and `from geovla_jax import train` does not
     # drag the serving stack into a data-only process.
-    if name not in _PUBLIC:
-        raise AttributeError(f"module 'geovla_jax' has no attribute {name!r}")
-    import importlib
-
-    module, attr = _PUBLIC[name]
-    return getattr(importlib.import_module(module), attr)
+    if name in _PUBLIC:
+        module, attr = _PUBLIC[name]
+        return getattr(importlib.import_module(module), attr)
+    if f"geovla_jax.{name}" in _ALIASES:   # `from geovla_jax import geometry` (an old path)
+        return importlib.import_module(_ALIASES[f"geovla_jax.{name}"])
+    raise AttributeError(f"module 'geovla_jax' has no attribute {name!r}")

@@ -209,7 +209,7 @@ def test_unknown_ablation_value_is_named(field, value):
 @pytest.fixture(scope="module")
 def saved_checkpoint(tmp_path_factory, config):
     from geovla_jax.models.geovla import GeoVLA
-    from geovla_jax.training.step import create_train_state
+    from geovla_jax.training.state import create_train_state
     from geovla_jax.data.synthetic import synthetic_statistics
     workdir = tmp_path_factory.mktemp("ckpt")
     b = {k: jnp.asarray(v) for k, v in synthetic_batch(config, 1).items()}

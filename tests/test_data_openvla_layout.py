@@ -171,7 +171,7 @@ def test_depth_and_rgb_only_datasets_train_together_from_one_config_on_two_proce
     import jax
 
     from geovla_jax.shared import parallel
-    from geovla_jax.training.step import Trainer
+    from geovla_jax.training.trainer import Trainer
 
     c = _mixture(published_dir)
     iters = [pipeline.make_train_iterator(c, seed=0, process_index=p, process_count=2) for p in range(2)]
@@ -180,7 +180,7 @@ def test_depth_and_rgb_only_datasets_train_together_from_one_config_on_two_proce
         assert max(sizes) - min(sizes) <= 1
     steps = [{k: np.concatenate([b[k] for b in rows]) for k in rows[0]} for rows in zip(*[
         [next(it) for _ in range(2)] for it in iters])]
-    trainer = Trainer(c, parallel.make_mesh(c.train.mesh, jax.devices()[:1]), steps[0])
+    trainer = Trainer(c, parallel.make_mesh(c.train.mesh, jax.devices()[:1]))
     state = trainer.init_state(0)
     before = jax.device_get(state.params)
     for batch in steps:

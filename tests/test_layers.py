@@ -68,3 +68,26 @@ def test_no_module_imports_a_layer_above_it():
 ])
 def test_the_rule_itself(importer, target, ok):
     assert (layer_of(target) <= layer_of(importer)) is ok
+
+
+@pytest.mark.parametrize("old,new", [
+    ("geovla_jax.policy", "geovla_jax.serving.policy"),
+    ("geovla_jax.geometry", "geovla_jax.shared.geometry"),
+    ("geovla_jax.diffusion", "geovla_jax.models.diffusion"),
+    ("geovla_jax.weights.openvla", "geovla_jax.checkpoints.openvla"),
+    ("geovla_jax.serve", "geovla_jax.serving.server"),
+])
+def test_the_flat_layouts_import_paths_are_the_new_modules_themselves(old, new):
+    import importlib
+    assert importlib.import_module(old) is importlib.import_module(new)
+
+
+def test_old_from_imports_and_the_public_names_resolve():
+    from geovla_jax import GeoVLAPolicy, evaluate, geometry, train
+    from geovla_jax.evaluation.suite_eval import evaluate as evaluate_
+    from geovla_jax.serving.policy import GeoVLAPolicy as policy_
+    from geovla_jax.shared import geometry as geometry_
+    from geovla_jax.training.loop import train as train_
+    from geovla_jax.weights import openvla
+    assert (GeoVLAPolicy, evaluate, geometry, train) == (policy_, evaluate_, geometry_, train_)
+    assert openvla.load_vlm.__module__ == "geovla_jax.checkpoints.openvla"

@@ -168,13 +168,12 @@ def test_the_sharded_loader_gives_each_device_exactly_its_slice(openvla_dir):
     """In process on this host's devices: every addressable shard equals the slice of the file's tensor its
     index names (on one CPU device the slice is the whole tensor; the 8-device run above covers real shards)."""
     from geovla_jax.shared import parallel
-    from geovla_jax.data.synthetic import synthetic_batch
-    from geovla_jax.training.step import Trainer
+    from geovla_jax.training.trainer import Trainer
     from geovla_jax.checkpoints import sharded
     src, tensors = openvla_dir
     config = _config(src, steps=0, global_batch=4)
     vlm = openvla.read_vlm_config(str(src))
-    trainer = Trainer(config, parallel.make_mesh(config.train.mesh), synthetic_batch(config, 4))
+    trainer = Trainer(config, parallel.make_mesh(config.train.mesh))
     loaded = sharded.load_sharded(str(src), vlm, trainer.abstract_vlm, trainer.state_sharding.params["params"]["vlm"])
     want = expected_vlm_leaves(tensors, vlm)
     flat = jax.tree_util.tree_flatten_with_path(loaded)[0]

@@ -30,7 +30,8 @@ def _observation(b=3, size=32, seed=0):
 def saved(tmp_path_factory, tiny_config, tiny_model):
     """(checkpoint dir, saved TrainState) of the session's tiny model, as train.py writes it."""
     from geovla_jax import checkpoints
-    from geovla_jax.training.step import TrainState, make_optimizer
+    from geovla_jax.training.optimizer import make_optimizer
+    from geovla_jax.training.state import TrainState
 
     params = tiny_model[1]
     zero = jnp.zeros((), jnp.int32)

@@ -60,11 +60,11 @@ def _steps_saved(workdir):
 def test_non_finite_steps_are_skipped_counted_and_then_stop_training(tmp_path):
     from geovla_jax.shared import parallel
     from geovla_jax.data.synthetic import synthetic_batch
-    from geovla_jax.training.step import Trainer
+    from geovla_jax.training.trainer import Trainer
     config = slim_tiny_config()          # the batch size of train.py's tiny runs: one shared compile
     good = synthetic_batch(config, config.train.global_batch)
     bad = dict(good, actions=np.full_like(good["actions"], np.nan))
-    trainer = Trainer(config, parallel.make_mesh(config.train.mesh, jax.devices()[:1]), good)
+    trainer = Trainer(config, parallel.make_mesh(config.train.mesh, jax.devices()[:1]))
     state = trainer.init_state(0)
     before = jax.device_get(state.params)
     state, metrics = trainer.step(state, trainer.global_batch(bad))
@@ -127,9 +127,14 @@ def test_sigkill_at_random_points_then_resume_matches_an_uninterrupted_run(tmp_p
         np.testing.assert_array_equal(x, y)
 
 
-def test_sigterm_saves_and_exits_zero(tmp_path, env):
+def test_sigterm_saves_and_exits_zero_and_the_resume_reuses_the_compiled_step(tmp_path, env):
+    """SIGTERM: a checkpoint at the next step boundary, exit 0. The run's own compilation cache (no
+    JAX_COMPILATION_CACHE_DIR: it lives in <workdir>/xla_cache) then serves the resumed run: it adds no
+    entry, i.e. it compiled nothing that takes a second, its train step included."""
+    own_cache = {k: v for k, v in env.items() if not k.startswith("JAX_PERSISTENT_CACHE") and
+                 k != "JAX_COMPILATION_CACHE_DIR"}
     run = tmp_path / "term"
-    proc = subprocess.Popen(_cmd(run, steps=10_000), cwd=ROOT, env=env, stdout=subprocess.PIPE,
+    proc = subprocess.Popen(_cmd(run, steps=10_000), cwd=ROOT, env=own_cache, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
     deadline = time.time() + 600
     while time.time() < deadline and not _steps_saved(run):
@@ -141,3 +146,11 @@ def test_sigterm_saves_and_exits_zero(tmp_path, env):
     assert saved and saved[-1] < 10_000
     step, _ = _final_params(run)
     assert step == saved[-1]
+    cache = run / "xla_cache"
+    entries = set(os.listdir(cache))
+    assert entries, "the first run wrote no compilation cache"
+    resume = subprocess.run(_cmd(run, steps=step + 2), cwd=ROOT, env=own_cache, capture_output=True, text=True,
+                            timeout=600)
+    assert resume.returncode == 0, resume.stdout[-2000:] + resume.stderr[-2000:]
+    assert _final_params(run)[0] == step + 2
+    assert set(os.listdir(cache)) == entries, "the resumed run recompiled: " + str(set(os.listdir(cache)) - entries)

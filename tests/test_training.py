@@ -108,13 +108,46 @@ def _params(state):
             for p, v in jax.tree_util.tree_flatten_with_path(jax.device_get(state.params))[0]}
 
 
-def test_stopping_and_resuming_gives_identical_params(tmp_path):
+def _with_wandb_offline(config):
+    config.log.wandb, config.log.wandb_mode = "geovla-tests", "offline"
+    return config
+
+
+def _tensorboard_scalars(workdir) -> dict:
+    import glob
+
+    import tensorflow as tf
+    out = {}
+    for path in sorted(glob.glob(os.path.join(workdir, "tensorboard", "events.*"))):
+        for event in tf.compat.v1.train.summary_iterator(path):
+            for value in event.summary.value:
+                out.setdefault(value.tag, []).append(event.step)
+    return out
+
+
+def test_stopping_and_resuming_gives_identical_params_and_one_continuous_log(tmp_path):
+    """The resumed run's weights equal an uninterrupted run's, and its logs continue the first run's:
+    metrics.jsonl, TensorBoard and the same W&B run (offline mode, written under the workdir)."""
+    import glob
+
     from geovla_jax.training import loop
     straight, _ = loop.train(_tiny(5), str(tmp_path / "a"), progress=False)
-    first, m1 = loop.train(_tiny(3), str(tmp_path / "b"), progress=False)
+    first, m1 = loop.train(_with_wandb_offline(_tiny(3)), str(tmp_path / "b"), progress=False)
     assert m1["step"] == 3
-    resumed, m2 = loop.train(_tiny(5), str(tmp_path / "b"), progress=False)
+    resumed, m2 = loop.train(_with_wandb_offline(_tiny(5)), str(tmp_path / "b"), progress=False)
     assert m2["step"] == 5
+    with open(tmp_path / "b" / "metrics.jsonl") as f:
+        rows = [json.loads(line) for line in f]
+    assert [r["step"] for r in rows] == [1, 2, 3, 4, 5]
+    assert all(np.isfinite(r["train/loss"]) and r["train/steps_per_s"] > 0 for r in rows)
+    assert "train/lr" not in rows[0]            # constant lr: in the config, not in the logs
+    assert _tensorboard_scalars(tmp_path / "b")["train/loss"] == [1, 2, 3, 4, 5]
+    run_id = (tmp_path / "b" / "wandb_run_id").read_text().strip()
+    runs = sorted(glob.glob(str(tmp_path / "b" / "wandb" / "offline-run-*")))
+    assert len(runs) == 2 and all(r.endswith(run_id) for r in runs)      # one W&B run, resumed
+    logged = open(glob.glob(os.path.join(runs[-1], "*.wandb"))[0], "rb").read()
+    assert b"train/loss" in logged and b"train/grad_norm" in logged
+    assert not os.path.exists(tmp_path / "a" / "wandb")                 # off unless a project is named
     a, b = _params(straight), _params(resumed)
     assert a.keys() == b.keys()
     for k in a:
@@ -132,10 +165,10 @@ def test_resuming_at_step_5000_reads_the_data_from_step_5000_only(tmp_path):
     from geovla_jax.shared import parallel
     from geovla_jax.training import loop
     from geovla_jax.data.synthetic import synthetic_batch, synthetic_statistics
-    from geovla_jax.training.step import Trainer
+    from geovla_jax.training.trainer import Trainer
     config = _tiny(5002)
     batch = lambda step: synthetic_batch(config, config.train.global_batch, seed=step)  # noqa: E731
-    trainer = Trainer(config, parallel.make_mesh(config.train.mesh), batch(0))
+    trainer = Trainer(config, parallel.make_mesh(config.train.mesh))
     state = trainer.init_state(0)
     state = state.replace(step=jax.device_put(np.int32(5000), state.step.sharding))
     ckpt = checkpoints.Checkpointer(str(tmp_path), config)
@@ -186,12 +219,12 @@ def test_paper_config_fails_fast_naming_the_fields_to_set(tmp_path):
 def test_frozen_vision_and_llm_stay_fixed_while_the_rest_trains():
     from geovla_jax.shared import parallel
     from geovla_jax.data.synthetic import synthetic_batch
-    from geovla_jax.training.step import Trainer
+    from geovla_jax.training.trainer import Trainer
     config = slim_tiny_config()
     config.model.vlm.freeze_vision = config.model.vlm.freeze_llm = True
     config.train.global_batch = 4
     batch = synthetic_batch(config, 4)
-    trainer = Trainer(config, parallel.make_mesh(config.train.mesh, jax.devices()[:1]), batch)
+    trainer = Trainer(config, parallel.make_mesh(config.train.mesh, jax.devices()[:1]))
     state = trainer.init_state(0)
     before = jax.device_get(state.params["params"])
     for _ in range(2):
@@ -223,7 +256,53 @@ def test_tiny_model_loss_falls_on_a_real_rlds_dataset(tmp_path):
     loop.train(config, str(tmp_path / "work"), progress=False)
     import json
     with open(tmp_path / "work" / "metrics.jsonl") as f:
-        losses = [json.loads(line)["loss"] for line in f]
+        losses = [json.loads(line)["train/loss"] for line in f]
     assert len(losses) == 60
     first, last = np.mean(losses[:5]), np.mean(losses[-10:])
     assert last < 0.6 * first, f"loss fell only from {first:.3f} to {last:.3f}"
+
+
+def test_periodic_actions_fall_on_their_steps_and_the_last():
+    from geovla_jax.training.loop import is_due
+    assert [s for s in range(1, 13) if is_due(s, 5, 12)] == [5, 10, 12]
+    assert [s for s in range(1, 13) if is_due(s, 0)] == []          # 0 = never
+    assert [s for s in range(1, 7) if is_due(s, 2)] == [2, 4, 6]
+
+
+def test_learning_rate_schedules_and_what_the_step_logs(tiny_config):
+    from geovla_jax.shared.errors import ConfigError
+    from geovla_jax.training.optimizer import has_schedule, learning_rate
+    c = tiny_config.copy_and_resolve_references()
+    c.train.steps, c.train.lr = 100, 1e-3
+    assert learning_rate(c) == 1e-3 and not has_schedule(c)           # the paper's constant lr: a float
+    c.train.warmup_steps = 10
+    lr = learning_rate(c)
+    np.testing.assert_allclose([lr(0), lr(5), lr(10), lr(99)], [0.0, 5e-4, 1e-3, 1e-3], rtol=1e-6)
+    c.train.lr_schedule, c.train.final_lr_ratio = "cosine", 0.1
+    lr = learning_rate(c)
+    mid = 1e-4 + (1e-3 - 1e-4) * 0.5 * (1 + np.cos(np.pi * 45 / 90))  # halfway through the decay
+    np.testing.assert_allclose([lr(0), lr(10), lr(55), lr(100)], [0.0, 1e-3, mid, 1e-4], rtol=1e-5)
+    c.train.lr_schedule = "linear"
+    with pytest.raises(ConfigError, match="train.lr_schedule='linear'"):
+        learning_rate(c)
+    c.train.lr_schedule, c.train.warmup_steps = "constant", 100
+    with pytest.raises(ConfigError, match="warmup_steps=100"):
+        learning_rate(c)
+
+
+@pytest.mark.parametrize("schedule", ["constant", "cosine"])
+def test_the_step_reports_the_lr_it_applied_only_under_a_schedule(schedule):
+    from geovla_jax.data.synthetic import synthetic_batch
+    from geovla_jax.models.geovla import GeoVLA
+    from geovla_jax.training.optimizer import make_optimizer
+    from geovla_jax.training.state import create_train_state
+    from geovla_jax.training.step import train_step
+    config = slim_tiny_config()
+    config.train.lr_schedule, config.train.warmup_steps = schedule, 0
+    model = GeoVLA(config.model)
+    batch = synthetic_batch(config, 2)
+    state = jax.eval_shape(lambda r: create_train_state(config, model, batch, r, make_optimizer(config, None)),
+                           jax.random.PRNGKey(0))
+    _, metrics = jax.eval_shape(lambda s, b: train_step(config, model, make_optimizer(config, s.params), s, b),
+                                state, batch)
+    assert ("lr" in metrics) is (schedule == "cosine")

@@ -16,6 +16,7 @@ from geovla_jax.checkpoints.assets import (TOKENIZER_ASSET, asset_bytes, checkpo
                                            file_asset, tokenizer_assets)
 from geovla_jax.checkpoints.orbax_store import (ITEMS, Checkpointer, config_from_json, config_to_json,
                                                 load_for_inference, read_assets, restore_params)
+from geovla_jax.shared.errors import CheckpointError
 
-__all__ = ["TOKENIZER_ASSET", "asset_bytes", "checkpoint_tokenizer", "file_asset", "tokenizer_assets", "ITEMS",
+__all__ = ["CheckpointError", "TOKENIZER_ASSET", "asset_bytes", "checkpoint_tokenizer", "file_asset", "tokenizer_assets", "ITEMS",
            "Checkpointer", "config_from_json", "config_to_json", "load_for_inference", "read_assets", "restore_params"]

@@ -31,6 +31,7 @@ def _vit(width, depth, heads, mlp, patch, image_size, registers, layerscale, tim
         layerscale=layerscale,     # DINOv2 uses LayerScale; SigLIP does not
         class_token=registers > 0, # DINOv2 has a CLS token, SigLIP does not
         feature_layer=-2,          # features of the second-to-last block (Prismatic)
+        act="gelu",                # MLP activation (OpenVLA's config.json may name gelu_pytorch_tanh)
     ))
 
 
@@ -163,8 +164,7 @@ def get_config(arg: str = "paper") -> ml_collections.ConfigDict:
     m.action_dim = 7
     m.chunk = 16                      # T: current + 15 future actions
     m.state_dim = 0                   # >0 adds a state condition token c_S (ManiSkill2 setting)
-    m.modality_modes = ("full", "vl_only", "geo_only")
-    m.mode_probs = (1 / 3, 1 / 3, 1 / 3)   # per-sample training draw of the modality mode
+    m.mode_probs = (1 / 3, 1 / 3, 1 / 3)   # per-sample training draw of the modality mode (full, vl_only, geo_only)
     m.use_point_branch = not openvla  # False = the 2D baseline (vl_only throughout, no PEN, no depth read)
     m.cfg_dropout = 0.1               # p of replacing both condition tokens by `uncond` tokens
     m.cfg_scale = 1.5                 # classifier-free guidance scale at inference
@@ -177,6 +177,7 @@ def get_config(arg: str = "paper") -> ml_collections.ConfigDict:
         ddim_loop="unrolled",         # unrolled | fori: DDIM steps as straight-line code or a lax.fori_loop
     ))
     m.point_frame = "ee_translation"  # ee_translation | ee_pose
+    m.fused = False                   # set only by serving/inference_form: the policy's fused projections
 
     # ---- diffusion ----
     d = c.diffusion = ml_collections.ConfigDict()
@@ -192,7 +193,6 @@ def get_config(arg: str = "paper") -> ml_collections.ConfigDict:
     data.datasets = (((OPENVLA_LIBERO[0], 1.0),) if openvla else (("demo", 1.0),) if tiny else
                      (("libero_spatial", 1.0),))   # (name, weight) or (name, weight, layout in data.layouts)
     data.shuffle_buffer = 10_000      # frames per shuffled block (summed over datasets; ~2 blocks held in memory)
-    data.image_size = m.vlm.image_size
     data.workspace_min = (-1.0, -1.0, -1.0)   # crop of the point map in the EE frame (metres)
     data.workspace_max = (1.0, 1.0, 1.0)
     data.far_clip = 3.0               # depth beyond this is invalid (metres)
@@ -214,6 +214,9 @@ def get_config(arg: str = "paper") -> ml_collections.ConfigDict:
     t.global_batch = 16 if tiny else 256
     t.steps = 20 if tiny else 20_000
     t.lr = 1e-3 if tiny else 2e-5
+    t.lr_schedule = "constant"        # constant (the paper) | cosine (to lr * final_lr_ratio at train.steps)
+    t.warmup_steps = 0                # linear warmup from 0 before the schedule (0 = none)
+    t.final_lr_ratio = 0.0            # cosine: the last step's lr as a fraction of lr
     t.weight_decay = 0.0
     t.grad_clip = 1.0
     t.log_every = 5 if tiny else 50
@@ -226,6 +229,14 @@ def get_config(arg: str = "paper") -> ml_collections.ConfigDict:
     t.eval_every = 0                  # steps between in-training MJX evaluations (0 = off)
     t.eval_episodes = 2               # initial states per task in each in-training evaluation
     t.peak_tflops = 0.0               # per-device bf16 peak for the logged MFU (989 for H100/H200); 0 = off
+    t.compilation_cache = True        # persistent XLA cache: $JAX_COMPILATION_CACHE_DIR, else <workdir>/xla_cache
+
+    # ---- logging (training/metrics.py; metrics.jsonl is always written) ----
+    lg = c.log = ml_collections.ConfigDict()
+    lg.tensorboard = True             # <workdir>/tensorboard (needs tensorboardX)
+    lg.wandb = ""                     # a Weights & Biases project name; "" = off
+    lg.wandb_entity = ""              # W&B team or user ("" = your default)
+    lg.wandb_mode = ""                # online | offline | disabled; "" = W&B's default (WANDB_MODE)
 
     # ---- evaluation (eval.py defaults; flags override) ----
     e = c.eval = ml_collections.ConfigDict()

@@ -1,9 +1,9 @@
 """Instruction -> prompt token ids, as OpenVLA feeds its Llama-2 (and a byte tokenizer for tiny configs).
 
-Sequence layout (DESIGN §2), identical in training and at inference:
+Sequence layout (docs/architecture.md §5), identical in training and at inference:
   [BOS] + tokens("In: What action should the robot take to {instruction.lower()}?\\nOut:") + suffix + [EOS]
 - SentencePiece (a checkpoint's Llama `tokenizer.model`): suffix = the empty-space piece "▁" (id 29871 in
-  Llama-2), which OpenVLA appends after the prompt; EOS closes the sequence as in DESIGN §2, so the
+  Llama-2), which OpenVLA appends after the prompt; EOS closes the sequence, so the
   cognition feature (hidden state at the last real token) sits on EOS. pad = the config's pad id
   (32000: OpenVLA's added pad token) or, from a bare path, the vocabulary size.
 - Byte tokenizer (no checkpoint): 0 unk, 1 BOS, 2 EOS, byte b -> b + 3, pad 259 (or the config's pad id,

@@ -7,7 +7,7 @@ strategies of serving/strategies.py.
 
 from geovla_jax.evaluation.suite_eval import (RandomPolicy, block_runner, comparison_table, episode_pairs,
                                               evaluate, observation, results_table, rollout, save_gif,
-                                              sweep_variation, write_report)
+                                              strategy_factory, sweep_variation, write_report)
 
 __all__ = ["RandomPolicy", "block_runner", "comparison_table", "episode_pairs", "evaluate", "observation",
-           "results_table", "rollout", "save_gif", "sweep_variation", "write_report"]
+           "results_table", "rollout", "save_gif", "strategy_factory", "sweep_variation", "write_report"]

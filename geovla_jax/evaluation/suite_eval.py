@@ -18,7 +18,7 @@ from typing import Callable
 import jax
 import numpy as np
 
-from geovla_jax.serving.strategies import OpenLoop, action_block
+from geovla_jax.serving.strategies import OpenLoop, action_block, make_strategy
 from geovla_jax.shared.files import write_json, write_text
 from geovla_jax.sim import suites, variations
 
@@ -35,6 +35,14 @@ class RandomPolicy:
     def act(self, obs, seed=None):
         b = np.shape(obs["image"])[0]
         return self._rng.uniform(-1.0, 1.0, (b, self.chunk, self.action_dim)).astype(np.float32)
+
+
+def strategy_factory(eval_settings) -> Callable:
+    """config.eval (or a dict with its keys) -> a function returning a fresh execution strategy: open loop
+    `open_loop_steps`, or the adaptive ensemble of `ensemble_horizon` chunks with `ensemble_alpha`."""
+    e = eval_settings
+    return lambda: make_strategy(e["strategy"], open_loop_steps=e["open_loop_steps"], horizon=e["ensemble_horizon"],
+                                 alpha=e["ensemble_alpha"])
 
 
 def episode_pairs(num_tasks: int, episodes_per_task: int, task_ids=None) -> list[tuple[int, int]]:

@@ -1,4 +1,4 @@
-"""DDPM training and DDIM sampling for action chunks (DESIGN §2 "Diffusion", API in §5).
+"""DDPM training and DDIM sampling for action chunks (numbers: docs/architecture.md §5).
 
 The schedule is a pytree, so it passes through `jax.jit`. Sampling is a `lax.fori_loop` (one compiled
 body however many steps) or the same steps unrolled into straight-line code (longer compile; no loop

@@ -24,7 +24,7 @@ class GeoVLA(nn.Module):
     def setup(self):
         c = self.config
         dtype = jnp.dtype(c.compute_dtype)
-        attention, fused = c.get("attention", "xla"), c.get("fused", False)
+        attention, fused = c.attention, c.fused
         self.vlm = PrismaticVLM(c.vlm, dtype, attention, fused, name="vlm")
         self.point_encoder = (make_point_encoder(c.pen, dtype, "pen", attention, fused)
                               if c.use_point_branch else None)

@@ -60,8 +60,8 @@ class PrismaticVLM(nn.Module):
         c = self.config
         if num_patches(c.dino) != num_patches(c.siglip):
             raise ValueError(f"vlm config: dino gives {num_patches(c.dino)} patches, siglip {num_patches(c.siglip)}")
-        scan, remat, policy = c.get("scan_layers", True), c.get("remat", False), c.get("remat_policy", "nothing_saveable")
-        vit_remat = remat and c.get("remat_vision", True)
+        scan, remat, policy = c.scan_layers, c.remat, c.remat_policy
+        vit_remat = remat and c.remat_vision
         self.dino = ViT(c.dino, self.dtype, scan, vit_remat, policy, self.attention)
         self.siglip = ViT(c.siglip, self.dtype, scan, vit_remat, policy, self.attention)
         self.projector = Projector(c.projector_hidden, c.llm.width, self.dtype)

@@ -120,7 +120,7 @@ class ViT(nn.Module):
             x = jnp.concatenate([jnp.broadcast_to(t.astype(x.dtype), (b,) + t.shape[1:]) for t in prefix] + [x], 1)
 
         kw = dict(width=d, heads=c.heads, mlp_dim=c.mlp_dim, layerscale=c.layerscale,
-                  act=c.get("act", "gelu"), dtype=self.dtype, attention=self.attention)
+                  act=c.act, dtype=self.dtype, attention=self.attention)
         k = feature_depth(c)
         x = BlockStack(ViTBlock, k, kw, self.scan, self.remat, self.remat_policy, name="blocks")(x)
         if self.is_initializing():

@@ -21,7 +21,7 @@ Batch (B = batch, S = vlm image size, P = point map size, L = text length, T = c
   actions        float32 [B, T, D]      normalised action chunk in [-1, 1]   (training only)
   action_mask    bool    [B, T]         False on steps padded past the episode end (training only)
   state          float32 [B, S']        only with model.state_dim > 0: normalised proprio/condition state
-  has_points     bool    [B]            optional (training): False on rows without depth (an RGB-only
+  has_points     bool    [B]            (training only) False on rows without depth (an RGB-only
                                         dataset, or the 2D baseline), which then train in vl_only mode
 
 Model input (`transforms.model_inputs(batch, config)`): the seven geometry fields become
@@ -48,6 +48,7 @@ def _shared(config, batch_size: int, with_actions: bool) -> dict:
     if with_actions:
         spec["actions"] = ((batch_size, m.chunk, m.action_dim), np.float32)
         spec["action_mask"] = ((batch_size, m.chunk), np.bool_)
+        spec["has_points"] = ((batch_size,), np.bool_)
     if m.state_dim:
         spec["state"] = ((batch_size, m.state_dim), np.float32)
     return spec
@@ -64,10 +65,10 @@ def expected_shapes(config, batch_size: int, with_actions: bool = True) -> dict:
     return {**_shared(config, batch_size, with_actions), **geometry}
 
 
-def model_input_shapes(config, batch_size: int, with_actions: bool = False) -> dict:
-    """{key: (shape, dtype)} of the model's input (after `transforms.model_inputs`)."""
+def model_input_shapes(config, batch_size: int) -> dict:
+    """{key: (shape, dtype)} of the model's input at inference (after `transforms.model_inputs`)."""
     p = config.model.pen.map_size
-    return {**_shared(config, batch_size, with_actions), "points": ((batch_size, p, p, 3), np.float32),
+    return {**_shared(config, batch_size, False), "points": ((batch_size, p, p, 3), np.float32),
             "point_valid": ((batch_size, p, p), np.bool_)}
 
 
@@ -75,17 +76,18 @@ def _dtype(value) -> np.dtype:
     return np.dtype(getattr(value, "dtype", np.asarray(value).dtype))
 
 
-def check_batch(batch: Mapping, config, with_actions: bool = True) -> None:
-    """Raise BatchError naming the first missing key, or the key whose shape/dtype is wrong."""
+def check_batch(batch: Mapping, config, with_actions: bool = True, rows: int | None = None) -> None:
+    """Raise BatchError naming the first missing key, or the key whose shape/dtype is wrong.
+
+    rows: the batch size the caller needs (the trainer: this process's share of train.global_batch);
+    None takes it from `image`."""
     if not isinstance(batch, Mapping):
         raise BatchError(f"batch must be a dict of arrays, got {type(batch).__name__}")
     first = batch.get("image")
     if first is None:
         raise BatchError(f"batch is missing 'image'; it has {sorted(batch)}")
-    bsz = np.shape(first)[0] if np.ndim(first) else 0
+    bsz = (np.shape(first)[0] if np.ndim(first) else 0) if rows is None else rows
     spec = expected_shapes(config, bsz, with_actions)
-    if "has_points" in batch:
-        spec["has_points"] = ((bsz,), np.bool_)
     for key, (shape, dtype) in spec.items():
         if key not in batch:
             raise BatchError(f"batch is missing {key!r}; it has {sorted(batch)}")

@@ -1,6 +1,6 @@
 """Camera geometry: pinhole intrinsics, look-at extrinsics, projection, and the full-resolution point map.
 
-Conventions (DESIGN §5, and the one point-map definition): geovla_jax/shared/transforms.py.
+Conventions (docs/architecture.md §6) and the one point-map definition: geovla_jax/shared/transforms.py.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Device mesh, the FSDP partition rule, and multi-host start-up (DESIGN §3).
+"""Device mesh, the FSDP partition rule, and multi-host start-up (docs/architecture.md §5).
 
 One mesh with axes ('data', 'fsdp'). The batch is split over both axes; every parameter (and
 optimizer moment) of at least `min_bytes` is split along its largest dimension divisible by the

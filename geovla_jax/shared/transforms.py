@@ -7,13 +7,13 @@ the same source instead of copies held together by parity tests (openpi's one tr
 loader and policy). What depends only on sizes (resize taps, the pixels a depth map is sampled at) is
 numpy computed from static shapes, once per size.
 
-A frame's path (DESIGN §2/§5), with where each step runs:
+A frame's path (docs/architecture.md §2), with where each step runs:
   decode_depth   stored depth -> metres                                          loader
   action_chunk   T-step chunk indices and pad mask from each step                 loader (per episode)
   raw_inputs     image resized to the VLM's size; depth sampled at the PEN's P x P loader, policy
                  grid with the source pixel coordinates of its columns and rows;
                  the end-effector rotation as a matrix
-  model_inputs   the batch form (batch.py) -> points / point_valid (`point_map`)  train step, policy
+  model_inputs   the batch form (shared/batch.py) -> points / point_valid (`point_map`)  train step, policy
 Normalisation of actions and state is data/normalization.py (numpy or jax.numpy, after batching).
 
 Conventions: OpenCV camera frame (x right, y down, z forward); pixel (row i, col j) has (u, v) = (j, i);

@@ -1,4 +1,4 @@
-"""LIBERO's own task set (130 tasks, 5 suites) in MJX (DESIGN §4).
+"""LIBERO's own task set (130 tasks, 5 suites) in MJX (docs/architecture.md §4).
 
   bddl.py           reader for LIBERO's BDDL task files (objects, fixtures, regions, init, goal, language)
   task_table.py     CLI writing data/libero_tasks.json from LIBERO's BDDL files; load() reads it at run time

@@ -1,4 +1,4 @@
-"""MJCF builder: one MJX model per LIBERO scene (DESIGN §4).
+"""MJCF builder: one MJX model per LIBERO scene (docs/architecture.md §4).
 
 Why one model per scene: MJX compiles a step per model *structure* (tens of seconds on CPU). LIBERO's
 130 tasks use 22 scenes (KITCHEN_SCENE1-10, LIVING_ROOM_SCENE1-6, STUDY_SCENE1-4 for libero_90 and

@@ -1,4 +1,4 @@
-"""The 3D variations of the paper's robustness study, on LIBERO's tasks (DESIGN §4).
+"""The 3D variations of the paper's robustness study, on LIBERO's tasks (README: Simulator).
 
     variation = {'kind': 'height' | 'scale' | 'camera' | 'support', 'level': ...}
 

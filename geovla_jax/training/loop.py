@@ -1,7 +1,8 @@
 """The training loop: data -> sharded train state -> steps, with checkpoints, logs, evaluation and resume.
 
 `train(config, workdir)` is what `python train.py` runs (train.py is only its command line); the demo,
-the ablation harness and tests call it directly.
+the ablation harness and tests call it directly. It sits on top of every other layer (it evaluates the
+policy in training), as big_vision's train.py sits above its evaluators: read it top to bottom.
 
 Start-up, in order (every check before anything compiles or a tensor is read):
 1. A GeoVLA checkpoint in `workdir` wins: the run resumes from its latest step, with the VLM
@@ -19,13 +20,12 @@ its own share of the data.
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import signal
 import time
 
-from geovla_jax.shared.errors import ConfigError, DataOrderError, NonFiniteError  # noqa: F401  (re-exported)
+from geovla_jax.shared.errors import ConfigError, NonFiniteError
 
 # Fields of config.model.vlm that an OpenVLA checkpoint's config.json decides.
 VLM_ARCHITECTURE = ("image_size", "dino", "siglip", "llm", "projector_hidden")
@@ -102,7 +102,8 @@ def make_eval_hook(config, stats, tokenizer=None):
     """`hook(params, step) -> scalars` running the MJX suite of config.eval on the current params, or None.
 
     Enabled by config.train.eval_every > 0; evaluates config.train.eval_episodes initial states per task
-    (config.eval sets the suite, batch, image size and horizon). Process 0 only.
+    with config.eval's suite, batch, image size, horizon and execution strategy (open loop k or the
+    adaptive ensemble), as eval.py does. Process 0 only.
     """
     import jax
     if not config.train.eval_every or jax.process_index() != 0:
@@ -116,7 +117,8 @@ def make_eval_hook(config, stats, tokenizer=None):
         policy = GeoVLAPolicy(config, jax.device_get(params), stats, tokenizer, seed=step)
         res = evaluation.evaluate(policy, e.suite, episodes_per_task=config.train.eval_episodes,
                                   image_size=e.image_size or config.model.vlm.image_size,
-                                  batch_size=e.batch_size, max_steps=e.max_steps or None, progress=False)
+                                  batch_size=e.batch_size, max_steps=e.max_steps or None,
+                                  strategy_fn=evaluation.strategy_factory(e), progress=False)
         return {"eval/success_rate": res["success_rate"], "eval/episodes": res["episodes"], "eval/wall_s": res["wall_s"]}
 
     return hook
@@ -134,16 +136,81 @@ class StopSignal:
         self.received = signal.Signals(signum).name
 
 
-def _writer(workdir):
+def is_due(step: int, every: int, last: int | None = None) -> bool:
+    """Whether a periodic action (log, checkpoint, evaluation) of period `every` (0 = never) falls on
+    `step`; `last` (the final step) is due too."""
+    return (every > 0 and step % every == 0) or step == last
+
+
+def enable_compilation_cache(workdir: str) -> str | None:
+    """A persistent XLA compilation cache, so a resumed run loads its compiled step instead of
+    recompiling it (about 90 s for the tiny config on 2 CPU cores, minutes for 7B).
+
+    Where JAX_COMPILATION_CACHE_DIR (or jax.config) already names a directory, that one is used;
+    otherwise `<workdir>/xla_cache`. Once a process has a cache directory it keeps it (JAX reads the
+    setting once), so later runs in the same process share the first one's. Returns the directory.
+    """
     import jax
-    if jax.process_index() != 0:
-        return None
-    try:
-        from tensorboardX import SummaryWriter
-    except ImportError:
-        logging.warning("tensorboardX not installed: no TensorBoard scalars")
-        return None
-    return SummaryWriter(os.path.join(workdir, "tensorboard"))
+
+    current = jax.config.jax_compilation_cache_dir
+    if current:
+        return current
+    path = os.path.join(os.path.abspath(workdir), "xla_cache")
+    jax.config.update("jax_compilation_cache_dir", path)
+    return path
+
+
+def _start_from(ckpt, config):
+    """(start step, config, assets): a GeoVLA checkpoint in the workdir wins (its VLM architecture and
+    tokenizer; OpenVLA's weights are never read again); else the OpenVLA directory's architecture and
+    tokenizer, its headers checked before anything compiles."""
+    from geovla_jax import checkpoints
+
+    latest = ckpt.latest_step()
+    if latest is not None:
+        saved_config, assets = ckpt.read_meta(latest)
+        config = with_vlm_architecture(config, saved_config.model.vlm, f"the checkpoint at step {latest}")
+        check_config(config, resuming=True)
+        return latest, config, assets
+    check_config(config)
+    if config.model.vlm.checkpoint in ("", "none"):
+        return 0, config, {}
+    from geovla_jax.checkpoints import openvla
+    config = with_vlm_architecture(config, openvla.read_vlm_config(config.model.vlm.checkpoint),
+                                   config.model.vlm.checkpoint)
+    openvla.check_files(config.model.vlm.checkpoint, config.model.vlm)   # headers only, before any compile
+    return 0, config, checkpoints.tokenizer_assets(config.model.vlm)
+
+
+def _initial_state(trainer, ckpt, config, start: int, data_state):
+    """The state at `start`: restored from the checkpoint (its data order checked against this run's),
+    or fresh, with OpenVLA's weights read straight onto the VLM's shardings when configured."""
+    from geovla_jax.data import pipeline
+
+    if start:
+        state, _, saved_data = ckpt.restore(trainer.abstract_state)
+        if data_state is not None:
+            pipeline.check_data_state(saved_data, data_state, allow_change=config.data.allow_order_change)
+        logging.warning("resumed from step %d", start)
+        return state
+    vlm_params = None
+    if config.model.vlm.checkpoint not in ("", "none"):
+        from geovla_jax.checkpoints import sharded
+        vlm_params = sharded.load_sharded(config.model.vlm.checkpoint, config.model.vlm, trainer.abstract_vlm,
+                                          trainer.state_sharding.params["params"]["vlm"])
+    return trainer.init_state(config.seed, vlm_params)
+
+
+def _gathered_params(state, step: int):
+    """The params on every process's host view: each takes part in gathering what process 0 evaluates."""
+    import jax
+    from geovla_jax.shared import parallel
+
+    if jax.process_count() == 1:
+        return state.params
+    from jax.experimental import multihost_utils
+    parallel.barrier(f"gather for eval {step}")
+    return multihost_utils.process_allgather(state.params, tiled=True)
 
 
 def train(config, workdir: str, stop: StopSignal | None = None, progress: bool = True, data=None):
@@ -156,59 +223,33 @@ def train(config, workdir: str, stop: StopSignal | None = None, progress: bool =
     from tqdm import tqdm
 
     from geovla_jax import checkpoints
-    from geovla_jax.training import flops
-    from geovla_jax.shared import parallel
     from geovla_jax.data import pipeline
-    from geovla_jax.checkpoints import checkpoint_tokenizer
-    from geovla_jax.training.step import Trainer
+    from geovla_jax.shared import parallel
+    from geovla_jax.training import flops
+    from geovla_jax.training.metrics import MetricsWriter
+    from geovla_jax.training.trainer import Trainer
 
     parallel.initialize_distributed()
+    if config.train.compilation_cache:
+        enable_compilation_cache(workdir)
     ckpt = checkpoints.Checkpointer(workdir, config)
-    latest = ckpt.latest_step()
-    start = latest or 0
-    if latest is not None:     # the GeoVLA checkpoint wins: its VLM architecture and tokenizer, never OpenVLA's weights again
-        saved_config, assets = ckpt.read_meta(start)
-        config = with_vlm_architecture(config, saved_config.model.vlm, f"the checkpoint at step {start}")
-        check_config(config, resuming=True)
-    else:
-        check_config(config)
-        assets = {}
-        if config.model.vlm.checkpoint not in ("", "none"):
-            from geovla_jax.checkpoints import openvla
-            config = with_vlm_architecture(config, openvla.read_vlm_config(config.model.vlm.checkpoint),
-                                           config.model.vlm.checkpoint)
-            openvla.check_files(config.model.vlm.checkpoint, config.model.vlm)   # headers only, before any compile
-            assets = checkpoints.tokenizer_assets(config.model.vlm)
+    start, config, assets = _start_from(ckpt, config)
     ckpt.config, ckpt.assets = config, assets     # saved with every step
-    tokenizer = checkpoint_tokenizer(config, assets)
-    mesh = parallel.make_mesh(config.train.mesh)
+    tokenizer = checkpoints.checkpoint_tokenizer(config, assets)
+    trainer = Trainer(config, parallel.make_mesh(config.train.mesh))
     batches, stats = (make_data(config, config.seed, start, tokenizer) if data is None else _injected(data, start))
     data_state = pipeline.data_state(config, plan=getattr(batches, "plan", None)) if data is None else None
-    first = next(batches)
-    trainer = Trainer(config, mesh, first)
-    if latest is not None:
-        state, _, saved_data = ckpt.restore(trainer.abstract_state)
-        if data_state is not None:
-            pipeline.check_data_state(saved_data, data_state, allow_change=config.data.allow_order_change)
-        logging.warning("resumed from step %d", start)
-    else:
-        vlm_params = None
-        if config.model.vlm.checkpoint not in ("", "none"):
-            from geovla_jax.checkpoints import sharded
-            vlm_params = sharded.load_sharded(config.model.vlm.checkpoint, config.model.vlm, trainer.abstract_vlm,
-                                              trainer.state_sharding.params["params"]["vlm"])
-        state = trainer.init_state(config.seed, vlm_params)
-    writer = _writer(workdir)
+    state = _initial_state(trainer, ckpt, config, start, data_state)
+
+    main = jax.process_index() == 0
+    writer = MetricsWriter(workdir, config, is_main=main)
     eval_hook = make_eval_hook(config, stats, tokenizer)
-    peak_tflops = config.train.peak_tflops
-    step_flops = flops.train_step_flops(config)
-    bar = tqdm(total=config.train.steps, initial=start, disable=not progress or jax.process_index() != 0,
-               dynamic_ncols=True, desc="train")
+    step_flops, peak = flops.train_step_flops(config), config.train.peak_tflops
+    bar = tqdm(total=config.train.steps, initial=start, disable=not progress or not main, dynamic_ncols=True,
+               desc="train")
     t = config.train
     metrics, last = {}, {}
-    t0, s0 = time.time(), start
-    step = start
-    pending = [first]
+    t0, s0, step = time.time(), start, start
 
     def check_halted():
         """At a sync point: stop with a checkpoint if the device state halted on non-finite steps."""
@@ -222,45 +263,31 @@ def train(config, workdir: str, stop: StopSignal | None = None, progress: bool =
 
     try:
         while step < t.steps:
-            local = pending.pop() if pending else next(batches)
-            state, metrics = trainer.step(state, trainer.global_batch(local))
+            state, metrics = trainer.step(state, trainer.global_batch(next(batches)))
             step += 1
             bar.update(1)
             stopping = stop is not None and stop.received
-            if (step % t.log_every == 0 or step == t.steps or step % t.ckpt_every == 0 or stopping
-                    or (t.eval_every and step % t.eval_every == 0)):
+            log_now, save_now = is_due(step, t.log_every, t.steps), is_due(step, t.ckpt_every)
+            eval_now = is_due(step, t.eval_every)
+            if log_now or save_now or eval_now or stopping:
                 check_halted()    # the only host reads of device values are here, where we sync anyway
-            if step % t.log_every == 0 or step == t.steps:
+            if log_now:
                 last = {k: float(v) for k, v in jax.device_get(metrics).items()}
-                dt = time.time() - t0
-                last["steps_per_s"] = (step - s0) / max(dt, 1e-9)
+                last["steps_per_s"] = (step - s0) / max(time.time() - t0, 1e-9)
                 last["samples_per_s"] = last["steps_per_s"] * t.global_batch
+                if peak:
+                    last["mfu"] = step_flops * last["steps_per_s"] / (peak * 1e12 * jax.device_count())
                 t0, s0 = time.time(), step
-                if peak_tflops:
-                    last["mfu"] = step_flops * last["steps_per_s"] / (peak_tflops * 1e12 * jax.device_count())
                 bar.set_postfix(loss=f"{last['loss']:.4f}", rate=f"{last['steps_per_s']:.2f}/s")
-                if writer is not None:
-                    for k, v in last.items():
-                        writer.add_scalar(f"train/{k}", v, step)
-                if jax.process_index() == 0:  # the same scalars as JSON lines, readable without TensorBoard
-                    with open(os.path.join(workdir, "metrics.jsonl"), "a") as f:
-                        f.write(json.dumps(dict(last, step=step)) + "\n")
-            if step % t.ckpt_every == 0:
+                writer.write(step, {f"train/{k}": v for k, v in last.items()})
+            if save_now:
                 ckpt.save(step, state, stats, data_state)
-            if t.eval_every and step % t.eval_every == 0:
-                params = state.params
-                if jax.process_count() > 1:   # every process takes part in gathering what process 0 evaluates
-                    from jax.experimental import multihost_utils
-                    parallel.barrier(f"gather for eval {step}")
-                    params = multihost_utils.process_allgather(params, tiled=True)
+            if eval_now:
+                params = _gathered_params(state, step)
                 if eval_hook is not None:   # process 0 only
                     scores = eval_hook(params, step)
                     bar.write(f"step {step}: " + ", ".join(f"{k} {v:.3f}" for k, v in scores.items()))
-                    if writer is not None:
-                        for k, v in scores.items():
-                            writer.add_scalar(k, v, step)
-                    with open(os.path.join(workdir, "metrics.jsonl"), "a") as f:
-                        f.write(json.dumps(dict(scores, step=step)) + "\n")
+                    writer.write(step, scores)
                 parallel.barrier(f"eval {step}")  # the others wait here, not inside a timed-out collective
             if stopping:
                 logging.warning("%s received: saving step %d and exiting", stop.received, step)
@@ -270,7 +297,6 @@ def train(config, workdir: str, stop: StopSignal | None = None, progress: bool =
     finally:
         ckpt.close()
         bar.close()
-        if writer is not None:
-            writer.close()
+        writer.close()
     last["step"] = step
     return state, last

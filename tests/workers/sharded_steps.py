@@ -34,7 +34,7 @@ def main():
     from jax.experimental import multihost_utils
     from geovla_jax.shared import parallel
     from geovla_jax.data.synthetic import synthetic_batch
-    from geovla_jax.training.step import Trainer
+    from geovla_jax.training.trainer import Trainer
     from tiny_slim import slim_tiny_config   # tests/ is on PYTHONPATH (the launching test sets it)
 
     config = slim_tiny_config()                  # these steps compile five times across processes
@@ -51,7 +51,7 @@ def main():
         devices = jax.devices()[:int(n)] if int(n) else jax.devices()
         mesh = parallel.make_mesh(config.train.mesh, devices)
         time.sleep(args.stagger_s * jax.process_index())  # a host that compiles late (CPU collectives wait 30 s)
-        trainer = Trainer(config, mesh, local(0))
+        trainer = Trainer(config, mesh)
         state = trainer.init_state(seed=0)
         losses = []
         for step in range(args.steps):

@@ -1,0 +1,87 @@
+"""One sink for a run's scalars: metrics.jsonl always, TensorBoard and Weights & Biases as configured.
+
+The loop hands every scalar it logs (train metrics, rates, in-training evaluation) to `write` once;
+this module decides where it goes, so no two places format the same numbers. Only process 0 writes.
+- `<workdir>/metrics.jsonl`: one JSON object per write, with its step; readable without any tool.
+- TensorBoard (`config.log.tensorboard`, needs tensorboardX): `<workdir>/tensorboard`, tags as given.
+- W&B (`config.log.wandb` = a project name; off when empty): the run id is kept in
+  `<workdir>/wandb_run_id`, so a resumed run continues the same W&B run. `config.log.wandb_mode`
+  ("online" | "offline" | "disabled", "" = W&B's own default / WANDB_MODE) and `wandb_entity` pass through.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+
+from geovla_jax.shared.errors import ConfigError
+
+log = logging.getLogger(__name__)
+
+
+def _config_dict(config) -> dict:
+    return json.loads(config.to_json_best_effort()) if hasattr(config, "to_json_best_effort") else dict(config)
+
+
+class MetricsWriter:
+    """`write(step, scalars)` to every configured sink; `close()` flushes them."""
+
+    def __init__(self, workdir: str, config, *, is_main: bool = True):
+        self.enabled = is_main
+        self.path = os.path.join(workdir, "metrics.jsonl")
+        self._tb = self._wandb = None
+        if not is_main:
+            return
+        os.makedirs(workdir, exist_ok=True)
+        if config.log.tensorboard:
+            try:
+                from tensorboardX import SummaryWriter
+            except ImportError:
+                log.warning("tensorboardX not installed: no TensorBoard scalars (metrics.jsonl has them)")
+            else:
+                self._tb = SummaryWriter(os.path.join(workdir, "tensorboard"))
+        if config.log.wandb:
+            self._wandb = _start_wandb(workdir, config)
+
+    def write(self, step: int, scalars: dict) -> None:
+        if not self.enabled:
+            return
+        scalars = {k: float(v) for k, v in scalars.items()}
+        with open(self.path, "a") as f:
+            f.write(json.dumps(dict(scalars, step=int(step))) + "\n")
+        if self._tb is not None:
+            for k, v in scalars.items():
+                self._tb.add_scalar(k, v, step)
+        if self._wandb is not None:
+            self._wandb.log(scalars, step=int(step))
+
+    def close(self) -> None:
+        if self._tb is not None:
+            self._tb.close()
+        if self._wandb is not None:
+            self._wandb.finish()
+        self._tb = self._wandb = None
+
+
+def _start_wandb(workdir: str, config):
+    try:
+        import wandb
+    except ImportError:
+        raise ConfigError(f"config.log.wandb={config.log.wandb!r} needs the wandb package (pip install wandb), "
+                          "or set --config.log.wandb='' to log without it") from None
+    id_file = os.path.join(workdir, "wandb_run_id")
+    if os.path.exists(id_file):
+        with open(id_file) as f:
+            run_id = f.read().strip()
+    else:
+        run_id = wandb.util.generate_id()
+        with open(id_file, "w") as f:
+            f.write(run_id)
+    kwargs = dict(project=config.log.wandb, id=run_id, resume="allow", dir=workdir, config=_config_dict(config),
+                  name=os.path.basename(os.path.abspath(workdir)))
+    if config.log.wandb_entity:
+        kwargs["entity"] = config.log.wandb_entity
+    if config.log.wandb_mode:
+        kwargs["mode"] = config.log.wandb_mode
+    return wandb.init(**kwargs)
