@@ -289,7 +289,7 @@ def _obs(b=2, size=32):
     (lambda o: o["state"].__setitem__((0, 0), np.nan), r"state'\] has non-finite"),
 ])
 def test_bad_policy_observation_is_named(config, edit, match):
-    from geovla_jax.serving.policy import ObservationError, validate_observation
+    from geovla_jax.serving.observation import ObservationError, validate_observation
     obs = _obs()
     edit(obs)
     with pytest.raises(ObservationError, match=match):

@@ -74,7 +74,7 @@ def reference(tiny_config, tiny_model):
     from geovla_jax.shared import transforms
     from geovla_jax.data import normalization
     from geovla_jax.models.geovla import GeoVLA, inference_modes, sample_actions
-    from geovla_jax.serving.policy import OBSERVATION_KEYS
+    from geovla_jax.serving.observation import OBSERVATION_KEYS
 
     stats = normalization.dataset_stats(STATS["demo"])
 
@@ -209,7 +209,7 @@ def test_state_vector_and_separate_ee_fields_give_the_same_actions(policy):
     (lambda o: o["camera_extrinsics"].__setitem__((0, 0, 3), np.nan), "'camera_extrinsics'] has non-finite"),
 ])
 def test_bad_observations_fail_naming_the_key(policy, edit, message):
-    from geovla_jax.serving.policy import ObservationError
+    from geovla_jax.shared.errors import ObservationError
 
     obs = _observation()
     edit(obs)
@@ -292,7 +292,7 @@ def test_a_checkpoint_of_another_model_is_refused_naming_the_missing_params(save
 
 
 def test_model_state_is_read_from_the_configured_observation_fields(tiny_config):
-    from geovla_jax.serving.policy import ObservationError, model_state
+    from geovla_jax.serving.observation import ObservationError, model_state
 
     config = tiny_config.copy_and_resolve_references()
     config.model.state_dim = 5

@@ -32,7 +32,7 @@ def metadata(policy) -> dict:
 
 def make_server(policy, host: str = "127.0.0.1", port: int = 8000) -> ThreadingHTTPServer:
     """An HTTP server bound to (host, port) (port 0 = any free port) answering /act and /metadata."""
-    from geovla_jax.serving.policy import ObservationError
+    from geovla_jax.shared.errors import ObservationError
 
     lock = threading.Lock()
     info = json.dumps(metadata(policy)).encode()
