@@ -9,6 +9,7 @@ import pytest
 
 tfds = pytest.importorskip("tensorflow_datasets")
 
+from geovla_jax.shared import parallel  # noqa: E402
 from geovla_jax.shared.batch import check_batch  # noqa: E402
 from geovla_jax.data import normalization, pipeline, rlds, rlds_writer  # noqa: E402
 from geovla_jax.data.toy_episodes import FOCAL, SIZE, make_episode  # noqa: E402
@@ -259,7 +260,7 @@ def test_synthetic_source_and_global_arrays_keep_the_contract(tiny_config):
     np.testing.assert_allclose(normalization.unnormalize_actions(batch["actions"], stats), batch["actions"],
                                atol=1e-6)
     mesh = Mesh(np.array(jax.devices()[:1]).reshape(1, 1), ("data", "fsdp"))
-    arrays = pipeline.to_global_array(batch, mesh)
+    arrays = parallel.to_global_array(batch, mesh)
     for key, value in batch.items():
         assert arrays[key].shape == value.shape
         np.testing.assert_array_equal(np.asarray(arrays[key]), value)

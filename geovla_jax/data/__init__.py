@@ -1,7 +1,7 @@
 """Input data: RLDS/TFDS datasets -> model batches (geovla_jax/shared/batch.py contract).
 
-  pipeline       make_train_iterator, load_or_compute_statistics, data_state / check_data_state,
-                 to_global_array (the trainer's API)
+  pipeline       make_train_iterator, load_or_compute_statistics, data_state / check_data_state
+                 (the trainer's API)
   order          the data order as a pure function of (seed, step): shares by frames, file order, blocks
   tfds_dir       a prepared TFDS dataset directory through tf.io.gfile (local, gs://, ...)
   rlds           one dataset -> frames (feature maps, the reader of an order, per-frame decoding through

@@ -484,20 +484,3 @@ def make_train_iterator(config, *, seed, start_step=0, process_index=None, proce
                      shuffle=shuffle, epochs=epochs)
     return Batches(config, plan, start_step=start_step, epochs=epochs, with_frame_ids=with_frame_ids,
                    tokenizer=tokenizer)
-
-
-def to_global_array(local_batch: dict, mesh, sharding=None):
-    """This process's rows -> global jax.Arrays (`jax.make_array_from_process_local_data`).
-
-    sharding: a jax.sharding.Sharding, a PartitionSpec on `mesh`, or None = leading (batch) axis split
-    over all mesh axes. Non-numeric entries (frame ids) are dropped.
-    """
-    import jax
-    from jax.sharding import NamedSharding, PartitionSpec
-
-    if sharding is None:
-        sharding = PartitionSpec(tuple(mesh.axis_names))
-    if isinstance(sharding, PartitionSpec):
-        sharding = NamedSharding(mesh, sharding)
-    return {k: jax.make_array_from_process_local_data(sharding, np.asarray(v))
-            for k, v in local_batch.items() if np.asarray(v).dtype.kind in "biuf"}

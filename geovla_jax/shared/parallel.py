@@ -105,6 +105,21 @@ def replicated(mesh: Mesh) -> NamedSharding:
     return NamedSharding(mesh, P())
 
 
+def to_global_array(local_batch: dict, mesh: Mesh, sharding=None) -> dict:
+    """This process's rows -> global jax.Arrays (`jax.make_array_from_process_local_data`).
+
+    sharding: a jax.sharding.Sharding, a PartitionSpec on `mesh`, or None = leading (batch) axis split
+    over all mesh axes. Non-numeric entries (frame ids) are dropped. (The trainer places its batches
+    itself, `Trainer.global_batch`, with the shapes it compiled for.)
+    """
+    if sharding is None:
+        sharding = P(tuple(mesh.axis_names))
+    if isinstance(sharding, P):
+        sharding = NamedSharding(mesh, sharding)
+    return {k: jax.make_array_from_process_local_data(sharding, np.asarray(v))
+            for k, v in local_batch.items() if np.asarray(v).dtype.kind in "biuf"}
+
+
 def check_batch_divisible(global_batch: int, mesh: Mesh) -> None:
     n = mesh.devices.size
     if global_batch % n:
