@@ -154,14 +154,26 @@ def test_resuming_at_step_n_yields_exactly_the_uninterrupted_batches(data_dir):
             np.testing.assert_array_equal(a[key], b[key], err_msg=key)
 
 
+def _reads(config, start: int) -> dict:
+    """What the reader pulls for the first two batches from `start`, per dataset, through the counters a
+    test installs (training installs none); the batches are checked against the definition too."""
+    import tensorflow as tf
+
+    plan = pipeline.make_plan(config, seed=5)
+    counters = {s.name: tf.Variable(tf.zeros([3], tf.int64), trainable=False) for s in plan.sources}
+    it = pipeline.Batches(config, plan, start_step=start, epochs=None, with_frame_ids=True,
+                          read_counters=counters)
+    for step, batch in enumerate(_take(it, 2), start):
+        assert list(batch["frame_id"]) == _expected_ids(plan, step)
+    drawn = order.consumed(start, plan.weights, plan.local_batch)   # where each dataset's reader starts
+    return {s.name: dict(zip(("segments", "records_skipped", "records"), counters[s.name].numpy().tolist()),
+                         frames_skipped=int(drawn[d] - plan.orders[d].block_start(drawn[d])))
+            for d, s in enumerate(plan.sources)}
+
+
 def test_resume_at_step_5000_does_the_data_work_of_step_10_and_hits_the_definition(data_dir):
     config = _config(data_dir, datasets=(("multi", 3.0), ("small", 1.0)), batch=8, buffer=24)
-    reads = {}
-    for start in (10, 5000):
-        it = pipeline.make_train_iterator(config, seed=5, with_frame_ids=True, start_step=start)
-        for step, batch in enumerate(_take(it, 2), start):
-            assert list(batch["frame_id"]) == _expected_ids(it.plan, step)
-        reads[start] = it.reads
+    reads = {start: _reads(config, start) for start in (10, 5000)}
     # A replay would read 5000 * 8 frames (~1,800 episodes); the resumed reader skips records in one file
     # at most and frames within one block, and reads about as much at step 5000 as at step 10.
     for name, lengths, files in [("multi", LENGTHS, 4), ("small", SMALL, 1)]:

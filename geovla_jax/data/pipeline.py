@@ -339,10 +339,10 @@ def check_data_state(saved: dict | None, current: dict, *, allow_change: bool = 
 
 # ---------------------------------------------------------------- batches
 
-def _tf_dataset(config, plan: Plan, *, start_step: int, stop_step: int | None):
-    """tf.data batches of steps [start_step, stop_step) (None: until the finite epochs end), and per
-    dataset (tally Variable, frames skipped at the start). Every table the reader follows (segments,
-    block permutations, rows per step) is computed here in numpy: no Python runs inside tf.data."""
+def _tf_dataset(config, plan: Plan, *, start_step: int, stop_step: int | None, read_counters=None):
+    """tf.data batches of steps [start_step, stop_step) (None: until the finite epochs end). Every table
+    the reader follows (segments, block permutations, rows per step) is computed here in numpy: no
+    Python runs inside tf.data. read_counters: see Batches."""
     import tensorflow as tf
 
     d = config.data
@@ -356,12 +356,12 @@ def _tf_dataset(config, plan: Plan, *, start_step: int, stop_step: int | None):
         stops = [None] * len(plan.weights)
     else:
         stops = order.consumed(stop_step, plan.weights, plan.local_batch)
-    streams, tallies = [], {}
+    streams = []
     for i in active:
         source = plan.sources[i]
         stop = None if stops[i] is None else int(stops[i])
-        ds, tally = source.stream(plan.orders[i], int(start[i]), stop, parallel=parallel)
-        tallies[source.name] = (tally, int(start[i] - plan.orders[i].block_start(start[i])))
+        ds = source.stream(plan.orders[i], int(start[i]), stop, parallel=parallel,
+                           counter=(read_counters or {}).get(source.name))
         streams.append(ds.map(source.decode_frame, deterministic=True,
                               num_parallel_calls=tf.data.AUTOTUNE if parallel < 0 else parallel))
     if len(streams) == 1:
@@ -375,7 +375,7 @@ def _tf_dataset(config, plan: Plan, *, start_step: int, stop_step: int | None):
     ds = ds.batch(plan.local_batch, drop_remainder=all(o.epochs is None for o in plan.orders))
     options = tf.data.Options()
     options.deterministic = True
-    return ds.prefetch(d.prefetch).with_options(options), tallies
+    return ds.prefetch(d.prefetch).with_options(options)
 
 
 def _finish(raw, config, stats_list, tok, with_frame_ids):
@@ -412,31 +412,24 @@ class Batches:
 
     The endless stream is served in windows of WINDOW_ROWS rows: each window is a tf.data pipeline
     built from numpy tables, started exactly where the previous one ended (the order being a pure
-    function of the step, a window boundary is an ordinary O(1) resume). `reads[name]` tells what the
-    current window's reader pulled so far: `segments` (sequential file reads), `records_skipped` (read
-    past without parsing), `records` (parsed), `frames_skipped` (drawn past at the window's start).
+    function of the step, a window boundary is an ordinary O(1) resume).
+
+    read_counters: a test's hook to measure resume cost, {dataset name: tf.Variable int64 [3]} that the
+    reader adds to as it pulls (rlds.RLDSSource.stream); None, as in training, puts no op in the reader.
     """
 
     def __init__(self, config, plan: Plan, *, start_step: int, epochs, with_frame_ids: bool,
-                 window_rows: int = WINDOW_ROWS, tokenizer=None):
-        self.config, self.plan, self._with_ids = config, plan, with_frame_ids
+                 window_rows: int = WINDOW_ROWS, tokenizer=None, read_counters=None):
+        self.config, self.plan, self._with_ids, self._counters = config, plan, with_frame_ids, read_counters
         self._tok = tokenizer or make_tokenizer(config)
         self._window = None if epochs is not None else max(1, window_rows // plan.local_batch)
         self._open(start_step)
 
     def _open(self, step: int):
         stop = None if self._window is None else step + self._window
-        self._dataset, self._tallies = _tf_dataset(self.config, self.plan, start_step=step, stop_step=stop)
+        self._dataset = _tf_dataset(self.config, self.plan, start_step=step, stop_step=stop,
+                                    read_counters=self._counters)
         self._batches, self._step, self._stop = self._dataset.as_numpy_iterator(), step, stop
-
-    @property
-    def reads(self) -> dict:
-        out = {}
-        for name, (tally, skipped) in self._tallies.items():
-            segments, records_skipped, records = (int(v) for v in tally.numpy())
-            out[name] = {"segments": segments, "records_skipped": records_skipped, "records": records,
-                         "frames_skipped": skipped}
-        return out
 
     def __iter__(self):
         return self

@@ -216,13 +216,14 @@ class RLDSSource:
             frames["state"] = tf.concat([tf.reshape(s, [hi - lo, -1]) for s in states], axis=-1)
         return frames
 
-    def stream(self, order, start: int, stop: int | None = None, *, parallel=-1):
-        """Undecoded frames of `order` (data/order.ShareOrder) for its draws [start, stop), and a tally.
+    def stream(self, order, start: int, stop: int | None = None, *, parallel=-1, counter=None):
+        """Undecoded frames of `order` (data/order.ShareOrder) for its draws [start, stop).
 
         Follows the order's read plan: from the start of the block holding draw `start` (records
         skipped inside one file only), whole blocks, each permuted, then the draws before `start`
-        dropped. The tally Variable counts [segments, records skipped unparsed, records parsed] as the
-        reader pulls them (read-ahead included): the measure of resume cost.
+        dropped. counter: None, or a tf.Variable int64 [3] (a test's, to measure resume cost) that gets
+        [segments, records skipped unparsed, records parsed] added as the reader pulls them
+        (read-ahead included); None adds no op to the reader.
         """
         import tensorflow as tf
 
@@ -230,22 +231,20 @@ class RLDSSource:
         segments, _, perms = order.read_plan(start, stop)
         if order.block > 1 and perms is None:
             raise ValueError("a block-shuffled stream needs a stop draw")
-        tally = tf.Variable(tf.zeros([3], tf.int64), trainable=False)
-
-        def count_segment(*seg):
-            with tf.control_dependencies([tally.assign_add(tf.stack([1, seg[1], 0]))]):
-                return tuple(tf.identity(x) for x in seg)
 
         def records(file, record, count, lo, hi):
             def tag(j, rec):
-                with tf.control_dependencies([tally.assign_add(tf.constant([0, 0, 1], tf.int64))]):
-                    return (tf.identity(rec), file, record + j, tf.where(j == 0, lo, 0),
-                            tf.where(j == count - 1, hi, -1))
+                return rec, file, record + j, tf.where(j == 0, lo, 0), tf.where(j == count - 1, hi, -1)
 
-            return self._records(file).skip(record).take(count).enumerate().map(tag)
+            pulled = self._records(file).skip(record).take(count)
+            if counter is not None:
+                pulled = _counted(pulled, counter, lambda _: [0, 0, 1])
+            return pulled.enumerate().map(tag)
 
         # One column per field: slicing a [n, 5] table into a TFRecordDataset's skip/take crashes TF 2.22.
-        plan = tf.data.Dataset.from_tensor_slices(tuple(segments.T)).map(count_segment)
+        plan = tf.data.Dataset.from_tensor_slices(tuple(segments.T))
+        if counter is not None:
+            plan = _counted(plan, counter, lambda file, record, *_: [1, record, 0])
         ds = plan.flat_map(records).map(self._episode_frames, num_parallel_calls=parallel, deterministic=True)
         ds = ds.unbatch()
         if order.block > 1:
@@ -255,7 +254,7 @@ class RLDSSource:
             ds = blocks.flat_map(lambda block, perm: tf.data.Dataset.from_tensor_slices(perm).map(
                 lambda i: tf.nest.map_structure(lambda x: x[i], block)))
         ds = ds.skip(start - order.block_start(start))
-        return (ds if stop is None else ds.take(stop - start)), tally
+        return ds if stop is None else ds.take(stop - start)
 
     def episode_columns(self, roles, parallel=-1):
         """Iterator of (file index, {role: numpy [T, ...]}) per episode, whole split in canonical order."""
@@ -301,3 +300,15 @@ class RLDSSource:
                 jit_compile=True, autograph=False)
         out.update(self._raw_inputs(*args))
         return out
+
+
+def _counted(ds, counter, amount):
+    """`ds` unchanged, with `amount(*element)` ([3] ints) added to `counter` as each element is pulled."""
+    import tensorflow as tf
+
+    def count(*element):
+        add = counter.assign_add(tf.cast(tf.stack(amount(*element)), tf.int64))
+        with tf.control_dependencies([add]):
+            return tuple(tf.identity(x) for x in element) if len(element) > 1 else tf.identity(element[0])
+
+    return ds.map(count)
