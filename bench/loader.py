@@ -1,7 +1,7 @@
 """Frames/s of the whole RLDS input pipeline on this machine (goal: >= 300 frames/s at 224 px).
 
 Writes a geovla-RLDS dataset of textured 224 px frames (JPEG RGB, float32 depth) once, then times
-`pipeline.make_train_iterator` batches after a warm-up. The loader ships the batch form (batch.py:
+`train_batches.make_train_iterator` batches after a warm-up. The loader ships the batch form (batch.py:
 depth sampled at the PEN's grid, no point map); mode `device` adds what the train step does with it
 first, `transforms.model_inputs` (the point map) jitted on this CPU. Prints the setup and one line per
 mode: wall-clock frames/s and CPU-ms per frame (process CPU time, all threads; steadier than frames/s
@@ -51,10 +51,10 @@ def ensure_dataset(root: str, episodes: int, steps: int, size: int, depth_encodi
 
 def first_batch_s(config, start_step: int) -> float:
     """Seconds from building the iterator at `start_step` to its first batch (statistics cached)."""
-    from geovla_jax.data import pipeline
+    from geovla_jax.data import train_batches
 
     start = time.perf_counter()
-    next(pipeline.make_train_iterator(config, seed=0, process_index=0, process_count=1, start_step=start_step))
+    next(train_batches.make_train_iterator(config, seed=0, process_index=0, process_count=1, start_step=start_step))
     return time.perf_counter() - start
 
 
@@ -62,9 +62,9 @@ def measure(config, batches: int, on_device: bool):
     import jax
 
     from geovla_jax.shared import transforms
-    from geovla_jax.data import pipeline
+    from geovla_jax.data import train_batches
 
-    it = pipeline.make_train_iterator(config, seed=0, process_index=0, process_count=1)
+    it = train_batches.make_train_iterator(config, seed=0, process_index=0, process_count=1)
     to_points = jax.jit(lambda b: transforms.model_inputs(b, config)) if on_device else None
 
     def step():

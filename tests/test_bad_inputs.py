@@ -105,19 +105,19 @@ def _rlds_config(data_dir):
 
 
 def test_missing_rlds_feature_is_named_with_what_the_dataset_has(toy_rlds):
-    from geovla_jax.data import pipeline, rlds
+    from geovla_jax.data import rlds, train_batches
     c = _rlds_config(toy_rlds)
     c.data.features.depth = "steps/observation/depth_typo"
     with pytest.raises(rlds.DatasetError, match=r"depth_typo.*"):
-        next(pipeline.make_train_iterator(c, seed=0))
+        next(train_batches.make_train_iterator(c, seed=0))
 
 
 def test_missing_dataset_is_named_with_what_the_data_dir_has(toy_rlds):
-    from geovla_jax.data import pipeline, rlds
+    from geovla_jax.data import rlds, train_batches
     c = _rlds_config(toy_rlds)
     c.data.datasets = (("libero_nowhere", 1.0),)
     with pytest.raises(rlds.DatasetError, match="libero_nowhere.*toy"):
-        next(pipeline.make_train_iterator(c, seed=0))
+        next(train_batches.make_train_iterator(c, seed=0))
 
 
 @pytest.mark.parametrize("datasets, match", [
@@ -134,12 +134,12 @@ def test_a_malformed_mixture_is_named_before_anything_runs(toy_rlds, datasets, m
 
 
 def test_a_resume_onto_another_data_order_names_what_changed(toy_rlds):
-    from geovla_jax.data import pipeline
+    from geovla_jax.data import order_plan
     c = _rlds_config(toy_rlds)
-    saved = pipeline.data_state(c, process_count=1)
+    saved = order_plan.data_state(c, process_count=1)
     c.train.global_batch = 4
-    with pytest.raises(pipeline.DataOrderError, match=r"global_batch: 2 -> 4.*allow_order_change"):
-        pipeline.check_data_state(saved, pipeline.data_state(c, process_count=1))
+    with pytest.raises(order_plan.DataOrderError, match=r"global_batch: 2 -> 4.*allow_order_change"):
+        order_plan.check_data_state(saved, order_plan.data_state(c, process_count=1))
 
 
 def test_episode_with_wrong_image_size_is_refused_by_the_writer(tmp_path):

@@ -49,16 +49,16 @@ def written(tmp_path_factory):
 
 
 def _pipeline_frames(config):
-    from geovla_jax.data import pipeline
+    from geovla_jax.data import train_batches
 
-    batches = list(pipeline.make_train_iterator(config, seed=0, epochs=1, shuffle=False))
+    batches = list(train_batches.make_train_iterator(config, seed=0, epochs=1, shuffle=False))
     frames = {k: np.concatenate([b[k] for b in batches]) for k in batches[0]}
     order = {_key(img): i for i, img in enumerate(frames["image"])}
     return frames, order
 
 
 def test_batches_equal_the_tf_pipeline_frame_by_frame_and_so_do_the_statistics(written):
-    from geovla_jax.data import pipeline
+    from geovla_jax.data import dataset_statistics
 
     config = _config(written)
     tf_frames, tf_order = _pipeline_frames(config)
@@ -72,7 +72,7 @@ def test_batches_equal_the_tf_pipeline_frame_by_frame_and_so_do_the_statistics(w
     for k in ("depth", "pixel_u", "pixel_v", "intrinsics", "extrinsics", "ee_pos", "ee_rot", "actions"):
         np.testing.assert_allclose(ours[k], tf_frames[k][rows], atol=2e-6, rtol=0, err_msg=k)
     assert set(ours) == set(tf_frames)
-    want = pipeline.load_or_compute_statistics(config)["toy"]
+    want = dataset_statistics.load_or_compute_statistics(config)["toy"]
     got = source.statistics()["toy"]
     assert got.keys() == want.keys() and got["num_frames"] == want["num_frames"] == sum(LENGTHS)
     for part in ("action",):

@@ -8,7 +8,7 @@ tfds = pytest.importorskip("tensorflow_datasets")
 
 from geovla_jax.shared import geometry  # noqa: E402
 from geovla_jax.shared.batch import check_batch  # noqa: E402
-from geovla_jax.data import pipeline  # noqa: E402
+from geovla_jax.data import order_plan, train_batches  # noqa: E402
 from geovla_jax.shared.transforms import model_inputs  # noqa: E402
 from geovla_jax.data.toy_episodes import camera_looking_down, intrinsics  # noqa: E402
 
@@ -100,7 +100,7 @@ def test_openvla_layout_with_episode_cameras_and_state_inputs_loads_by_config_al
     c.model.state_dim = 9
     c.model.point_frame = "ee_pose"
     c.data.depth_scale = 0.001
-    batches = list(pipeline.make_train_iterator(c, seed=0, epochs=1, shuffle=False, with_frame_ids=True))
+    batches = list(train_batches.make_train_iterator(c, seed=0, epochs=1, shuffle=False, with_frame_ids=True))
     assert sum(len(b["image"]) for b in batches) == 17
     first = batches[0]
     check_batch(first, c)
@@ -123,13 +123,13 @@ def test_openvla_layout_as_published_trains_the_2d_baseline_and_depth_is_never_r
 
     c = libero.get_config("openvla")                  # 2D baseline, *_no_noops, axis-angle, no depth
     c.data.data_dir, c.train.global_batch = published_dir, 4
-    batches = list(pipeline.make_train_iterator(c, seed=0, epochs=1, shuffle=False))
+    batches = list(train_batches.make_train_iterator(c, seed=0, epochs=1, shuffle=False))
     assert sum(len(b["image"]) for b in batches) == 37
     for b in batches[:-1]:
         check_batch(b, c)
         b = model_inputs(b, c)
         assert not b["has_points"].any() and not b["point_valid"].any() and not b["points"].any()
-    assert set(pipeline.make_plan(c, seed=0).sources[0].fields) == {"image", "action", "instruction"}
+    assert set(order_plan.make_plan(c, seed=0).sources[0].fields) == {"image", "action", "instruction"}
 
 
 def test_a_dataset_without_the_depth_the_config_needs_is_named_with_the_missing_feature(published_dir):
@@ -141,7 +141,7 @@ def test_a_dataset_without_the_depth_the_config_needs_is_named_with_the_missing_
     c.data.datasets = (("libero_spatial_no_noops", 1.0),)   # the default (GeoVLA) layout expects depth
     with pytest.raises(DatasetError, match=r"dataset 'libero_spatial_no_noops' has no feature "
                                            r"'steps/observation/depth' \(role 'depth'\).*layout with depth=''"):
-        pipeline.make_train_iterator(c, seed=0)
+        train_batches.make_train_iterator(c, seed=0)
 
 
 def _mixture(published_dir):
@@ -156,7 +156,7 @@ def _mixture(published_dir):
 
 def test_mixed_rgb_only_rows_carry_no_point_map(published_dir):
     c = _mixture(published_dir)
-    batch = next(pipeline.make_train_iterator(c, seed=0, with_frame_ids=True))
+    batch = next(train_batches.make_train_iterator(c, seed=0, with_frame_ids=True))
     depth_rows = batch["dataset_index"] == 0
     np.testing.assert_array_equal(batch["has_points"], depth_rows)
     assert depth_rows.sum() == len(depth_rows) // 2          # weights 1:1, rows per step fixed
@@ -174,7 +174,7 @@ def test_depth_and_rgb_only_datasets_train_together_from_one_config_on_two_proce
     from geovla_jax.training.step import Trainer
 
     c = _mixture(published_dir)
-    iters = [pipeline.make_train_iterator(c, seed=0, process_index=p, process_count=2) for p in range(2)]
+    iters = [train_batches.make_train_iterator(c, seed=0, process_index=p, process_count=2) for p in range(2)]
     for shares in iters[0].plan.shares:
         sizes = [b - a for a, b in shares]
         assert max(sizes) - min(sizes) <= 1

@@ -71,7 +71,7 @@ def test_a_block_draws_a_seeded_permutation_of_consecutive_stream_positions():
 
 tfds = pytest.importorskip("tensorflow_datasets")
 
-from geovla_jax.data import pipeline  # noqa: E402
+from geovla_jax.data import dataset_statistics, order_plan, train_batches  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -121,12 +121,12 @@ def _take(it, n):
 
 
 def test_index_lists_files_and_episodes_in_the_order_tfds_reads_them(data_dir):
-    stats = pipeline.load_or_compute_statistics(_config(data_dir))["multi"]
+    stats = dataset_statistics.load_or_compute_statistics(_config(data_dir))["multi"]
     assert stats["num_frames"] == sum(LENGTHS)
     builder = tfds.builder("multi", data_dir=data_dir)
     read = builder.as_dataset(split="train", shuffle_files=False, read_config=tfds.ReadConfig(add_tfds_id=True))
     tfds_order = [(e["tfds_id"].numpy().decode(), int(e["steps"].cardinality())) for e in read]
-    index = pipeline.make_plan(_config(data_dir), seed=0).indexes[0]
+    index = order_plan.make_plan(_config(data_dir), seed=0).indexes[0]
     ours = [(f"{name}__{r}", n) for name, lengths in zip(index["files"], index["episode_lengths"])
             for r, n in enumerate(lengths)]
     assert ours == tfds_order
@@ -134,7 +134,7 @@ def test_index_lists_files_and_episodes_in_the_order_tfds_reads_them(data_dir):
 
 def test_stream_follows_the_order_definition_and_rows_hold_the_frame_they_name(data_dir):
     config = _config(data_dir, datasets=(("multi", 3.0), ("small", 1.0)), batch=8, buffer=24)
-    it = pipeline.make_train_iterator(config, seed=5, with_frame_ids=True)
+    it = train_batches.make_train_iterator(config, seed=5, with_frame_ids=True)
     for step, batch in enumerate(_take(it, 12)):
         assert list(batch["frame_id"]) == _expected_ids(it.plan, step)
         for image, frame_id in zip(batch["image"], batch["frame_id"]):
@@ -143,11 +143,11 @@ def test_stream_follows_the_order_definition_and_rows_hold_the_frame_they_name(d
 
 def test_resuming_at_step_n_yields_exactly_the_uninterrupted_batches(data_dir):
     config = _config(data_dir, datasets=(("multi", 3.0), ("small", 1.0)), batch=8, buffer=24)
-    straight = _take(pipeline.make_train_iterator(config, seed=5, with_frame_ids=True), 14)
-    resumed = _take(pipeline.make_train_iterator(config, seed=5, with_frame_ids=True, start_step=9), 5)
-    plan = pipeline.make_plan(config, seed=5)          # windows of 3 steps: a read plan per window
-    windowed = _take(pipeline.Batches(config, plan, start_step=0, epochs=None, with_frame_ids=True,
-                                      window_rows=24), 14)
+    straight = _take(train_batches.make_train_iterator(config, seed=5, with_frame_ids=True), 14)
+    resumed = _take(train_batches.make_train_iterator(config, seed=5, with_frame_ids=True, start_step=9), 5)
+    plan = order_plan.make_plan(config, seed=5)        # windows of 3 steps: a read plan per window
+    windowed = _take(train_batches.Batches(config, plan, start_step=0, epochs=None, with_frame_ids=True,
+                                           window_rows=24), 14)
     for a, b in zip(straight[9:] + straight, resumed + windowed):
         assert a.keys() == b.keys()
         for key in a:
@@ -159,10 +159,10 @@ def _reads(config, start: int) -> dict:
     test installs (training installs none); the batches are checked against the definition too."""
     import tensorflow as tf
 
-    plan = pipeline.make_plan(config, seed=5)
+    plan = order_plan.make_plan(config, seed=5)
     counters = {s.name: tf.Variable(tf.zeros([3], tf.int64), trainable=False) for s in plan.sources}
-    it = pipeline.Batches(config, plan, start_step=start, epochs=None, with_frame_ids=True,
-                          read_counters=counters)
+    it = train_batches.Batches(config, plan, start_step=start, epochs=None, with_frame_ids=True,
+                               read_counters=counters)
     for step, batch in enumerate(_take(it, 2), start):
         assert list(batch["frame_id"]) == _expected_ids(plan, step)
     drawn = order.consumed(start, plan.weights, plan.local_batch)   # where each dataset's reader starts
@@ -177,7 +177,7 @@ def test_resume_at_step_5000_does_the_data_work_of_step_10_and_hits_the_definiti
     # A replay would read 5000 * 8 frames (~1,800 episodes); the resumed reader skips records in one file
     # at most and frames within one block, and reads about as much at step 5000 as at step 10.
     for name, lengths, files in [("multi", LENGTHS, 4), ("small", SMALL, 1)]:
-        per_file, block = len(lengths) // files, pipeline.make_plan(config, seed=5).orders[name == "small"].block
+        per_file, block = len(lengths) // files, order_plan.make_plan(config, seed=5).orders[name == "small"].block
         for start in (10, 5000):
             r = reads[start][name]
             assert r["records_skipped"] <= per_file - 1 and r["frames_skipped"] < block
@@ -188,16 +188,16 @@ def test_resume_at_step_5000_does_the_data_work_of_step_10_and_hits_the_definiti
 def test_two_processes_own_equal_frame_shares_and_draw_every_frame_equally_often(data_dir):
     config = _config(data_dir, datasets=(("uneven", 1.0),), batch=6, buffer=10)
     for count in (2, 3):
-        shares = [[f for b in pipeline.make_train_iterator(config, seed=0, epochs=1, shuffle=False,
-                                                           with_frame_ids=True, process_index=p,
-                                                           process_count=count) for f in b["frame_id"]]
+        shares = [[f for b in train_batches.make_train_iterator(config, seed=0, epochs=1, shuffle=False,
+                                                                with_frame_ids=True, process_index=p,
+                                                                process_count=count) for f in b["frame_id"]]
                   for p in range(count)]
         assert sorted(len(s) for s in shares) == [sum(UNEVEN) // count] * count
         assert sorted(f for s in shares for f in s) == sorted(
             f"uneven-train.tfrecord-00000-of-00001__{e}:{t}" for e, n in enumerate(UNEVEN) for t in range(n))
     # 2 processes x 2 rows x 30 steps = 2 epochs of each 30-frame share (3 whole blocks of 10 per epoch)
     config.train.global_batch = 4
-    draws = [f for p in range(2) for b in _take(pipeline.make_train_iterator(
+    draws = [f for p in range(2) for b in _take(train_batches.make_train_iterator(
         config, seed=0, with_frame_ids=True, process_index=p, process_count=2), 30) for f in b["frame_id"]]
     counts = np.unique(draws, return_counts=True)[1]
     assert len(counts) == sum(UNEVEN) and (counts == 2).all()
@@ -210,17 +210,18 @@ def test_data_state_names_each_change_and_a_changed_order_refuses_to_resume(data
 
     shutil.copytree(f"{data_dir}/small", tmp_path / "small")
     config = _config(str(tmp_path), datasets=(("small", 1.0),))
-    saved = pipeline.data_state(config, process_count=1)
-    assert saved["datasets"][0]["frames"] == sum(SMALL) and pipeline.data_state_changes(saved, saved) == []
-    assert pipeline.check_data_state(saved, pipeline.data_state(config, process_count=1)) == []
+    saved = order_plan.data_state(config, process_count=1)
+    assert saved["datasets"][0]["frames"] == sum(SMALL) and order_plan.data_state_changes(saved, saved) == []
+    assert order_plan.check_data_state(saved, order_plan.data_state(config, process_count=1)) == []
     config.seed = 1
-    changes = pipeline.data_state_changes(saved, pipeline.data_state(config, process_count=2))
+    changes = order_plan.data_state_changes(saved, order_plan.data_state(config, process_count=2))
     assert "seed: 0 -> 1" in changes and "process_count: 1 -> 2" in changes
     assert "dataset 'small' shares: [[0, 18]] -> [[0, 9], [9, 18]]" in changes
     shutil.rmtree(tmp_path / "small")
     write_toy(tmp_path, "small", (6, 6, 7), first_index=10)             # regenerated in place
     config.seed = 0
-    with pytest.raises(pipeline.DataOrderError, match=r"dataset 'small' fingerprint: content changed.*"
-                                                      r"dataset 'small' frames: 18 -> 19.*allow_order_change"):
-        pipeline.check_data_state(saved, pipeline.data_state(config, process_count=1))
-    assert len(pipeline.check_data_state(saved, pipeline.data_state(config, process_count=1), allow_change=True)) == 3
+    with pytest.raises(order_plan.DataOrderError, match=r"dataset 'small' fingerprint: content changed.*"
+                                                        r"dataset 'small' frames: 18 -> 19.*allow_order_change"):
+        order_plan.check_data_state(saved, order_plan.data_state(config, process_count=1))
+    current = order_plan.data_state(config, process_count=1)
+    assert len(order_plan.check_data_state(saved, current, allow_change=True)) == 3

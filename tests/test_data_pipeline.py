@@ -11,7 +11,7 @@ tfds = pytest.importorskip("tensorflow_datasets")
 
 from geovla_jax.shared import parallel  # noqa: E402
 from geovla_jax.shared.batch import check_batch  # noqa: E402
-from geovla_jax.data import normalization, pipeline, rlds, rlds_writer  # noqa: E402
+from geovla_jax.data import dataset_statistics, normalization, rlds, rlds_writer, train_batches  # noqa: E402
 from geovla_jax.data.toy_episodes import FOCAL, SIZE, make_episode  # noqa: E402
 
 LENGTHS = (5, 20, 3, 9)          # episode 1 is longer than a chunk, 2 shorter than a batch
@@ -49,8 +49,8 @@ def _config(data_dir, datasets=(("toy", 1.0),), batch=4):
 
 
 def _epoch(config, **kwargs):
-    batches = list(pipeline.make_train_iterator(config, seed=0, epochs=1, shuffle=False, with_frame_ids=True,
-                                                **kwargs))
+    batches = list(train_batches.make_train_iterator(config, seed=0, epochs=1, shuffle=False,
+                                                     with_frame_ids=True, **kwargs))
     return {k: np.concatenate([b[k] for b in batches]) for k in batches[0]}, batches
 
 
@@ -75,7 +75,7 @@ def test_batches_match_the_contract_and_every_frame_appears_once_per_epoch(data_
 
 def test_chunk_is_the_next_16_actions_with_last_repeated_and_masked_past_episode_end(data_dir, epoch):
     rows, _ = epoch
-    stats = pipeline.load_or_compute_statistics(_config(data_dir))["toy"]
+    stats = dataset_statistics.load_or_compute_statistics(_config(data_dir))["toy"]
     chunk = 16
     for i, image in enumerate(rows["image"]):
         ep, t = _source_of(image)
@@ -90,7 +90,7 @@ def test_chunk_is_the_next_16_actions_with_last_repeated_and_masked_past_episode
 
 def test_statistics_equal_numpy_over_all_frames_and_are_cached_beside_the_dataset(data_dir):
     config = _config(data_dir)
-    stats = pipeline.load_or_compute_statistics(config)
+    stats = dataset_statistics.load_or_compute_statistics(config)
     json.dumps(stats)
     actions = np.concatenate([make_episode(e, n)["steps"]["action"] for e, n in enumerate(LENGTHS)])
     s = stats["toy"]
@@ -100,21 +100,21 @@ def test_statistics_equal_numpy_over_all_frames_and_are_cached_beside_the_datase
     np.testing.assert_allclose(s["action"]["mean"], actions.mean(0), rtol=1e-6)
     np.testing.assert_allclose(s["action"]["std"], actions.std(0), rtol=1e-6, atol=1e-9)
     assert s["gripper"] == {"open": -1.0, "close": 1.0}
-    cached = os.path.join(tfds.builder("toy", data_dir=data_dir).data_dir, pipeline.STATS_FILE)
+    cached = os.path.join(tfds.builder("toy", data_dir=data_dir).data_dir, dataset_statistics.STATS_FILE)
     with open(cached) as f:
         on_disk = json.load(f)
     assert on_disk == s
     on_disk["num_frames"] = -1           # a cache hit returns the file, not a recomputation
     with open(cached, "w") as f:
         json.dump(on_disk, f)
-    assert pipeline.load_or_compute_statistics(config)["toy"]["num_frames"] == -1
+    assert dataset_statistics.load_or_compute_statistics(config)["toy"]["num_frames"] == -1
     config.data.gripper_close_is_max = False   # another mapping invalidates the cache
-    assert pipeline.load_or_compute_statistics(config)["toy"]["gripper"] == {"open": 1.0, "close": -1.0}
+    assert dataset_statistics.load_or_compute_statistics(config)["toy"]["gripper"] == {"open": 1.0, "close": -1.0}
     os.remove(cached)
 
 
 def _first(config, seed, n=3):
-    it = pipeline.make_train_iterator(config, seed=seed, with_frame_ids=True)
+    it = train_batches.make_train_iterator(config, seed=seed, with_frame_ids=True)
     return [next(it) for _ in range(n)]
 
 
@@ -144,7 +144,7 @@ def test_two_processes_split_the_frames_exactly_once_between_them(data_dir):
     assert not set(shares[0]) & set(shares[1])
     assert sorted(np.concatenate(shares)) == sorted(_epoch(config)[0]["frame_id"])
     with pytest.raises(ValueError, match="not divisible"):
-        pipeline.make_train_iterator(_config(data_dir, batch=5), seed=0, process_index=0, process_count=2)
+        train_batches.make_train_iterator(_config(data_dir, batch=5), seed=0, process_index=0, process_count=2)
 
 
 def test_point_map_equals_hand_computed_points_and_bad_depth_is_masked(data_dir):
@@ -181,7 +181,7 @@ def test_datasets_of_other_depth_resolutions_batch_together_each_row_back_projec
     from geovla_jax.shared.transforms import model_inputs
 
     config = _config(data_dir, datasets=(("toy", 1.0), ("wide", 1.0)), batch=8)
-    batch = next(pipeline.make_train_iterator(config, seed=0, with_frame_ids=True))
+    batch = next(train_batches.make_train_iterator(config, seed=0, with_frame_ids=True))
     check_batch(batch, config)
     inputs = model_inputs(batch, config)
     d, p = config.data, config.model.pen.map_size
@@ -205,10 +205,10 @@ def test_datasets_of_other_depth_resolutions_batch_together_each_row_back_projec
 
 def test_weighted_mix_draws_datasets_in_proportion(data_dir):
     config = _config(data_dir, datasets=(("toy", 3.0), ("other", 1.0)), batch=16)
-    it = pipeline.make_train_iterator(config, seed=0, with_frame_ids=True)
+    it = train_batches.make_train_iterator(config, seed=0, with_frame_ids=True)
     index = np.concatenate([next(it)["dataset_index"] for _ in range(16)])
     assert abs((index == 1).mean() - 0.25) < 0.06
-    stats = pipeline.load_or_compute_statistics(config)
+    stats = dataset_statistics.load_or_compute_statistics(config)
     assert stats["other"]["num_episodes"] == 3
 
 
@@ -216,18 +216,18 @@ def test_missing_feature_error_names_it_and_lists_the_dataset_features(data_dir)
     config = _config(data_dir)
     config.data.features.depth = "steps/observation/depth_m"
     with pytest.raises(rlds.DatasetError, match=r"no feature 'steps/observation/depth_m'.*steps/observation/depth"):
-        pipeline.make_train_iterator(config, seed=0)
+        train_batches.make_train_iterator(config, seed=0)
 
 
 def test_wrong_feature_shape_error_names_feature_and_shapes(data_dir):
     config = _config(data_dir)
     config.data.features.ee_pos = "steps/observation/state[0:2]"
     with pytest.raises(rlds.DatasetError, match=r"steps/observation/state \(role 'ee_pos'\) has shape \(2,\)"):
-        pipeline.make_train_iterator(config, seed=0)
+        train_batches.make_train_iterator(config, seed=0)
     config = _config(data_dir)
     config.model.action_dim = 6
     with pytest.raises(rlds.DatasetError, match=r"steps/action .* shape \(7,\), expected \(6,\)"):
-        pipeline.make_train_iterator(config, seed=0)
+        train_batches.make_train_iterator(config, seed=0)
 
 
 def test_empty_absent_or_stepless_dataset_is_a_clear_error(data_dir, tmp_path):
@@ -240,23 +240,23 @@ def test_empty_absent_or_stepless_dataset_is_a_clear_error(data_dir, tmp_path):
     tfds.dataset_builders.store_as_tfds_dataset(name="stepless", version="1.0.0", data_dir=str(tmp_path),
                                                 features=features, split_datasets={"train": [("0", stepless)]})
     with pytest.raises(ValueError, match="'stepless': no steps"):   # else repeat() would spin forever
-        pipeline.make_train_iterator(_config(str(tmp_path), datasets=(("stepless", 1.0),)), seed=0)
+        train_batches.make_train_iterator(_config(str(tmp_path), datasets=(("stepless", 1.0),)), seed=0)
     with pytest.raises(rlds.DatasetError, match=r"'nothing' not found in data_dir .*'stepless'"):
-        pipeline.make_train_iterator(_config(str(tmp_path), datasets=(("nothing", 1.0),)), seed=0)
+        train_batches.make_train_iterator(_config(str(tmp_path), datasets=(("nothing", 1.0),)), seed=0)
     config = _config(data_dir)
     config.data.split = "validation"
     with pytest.raises(rlds.DatasetError, match=r"no split 'validation'; it has \['train'\]"):
-        pipeline.make_train_iterator(config, seed=0)
+        train_batches.make_train_iterator(config, seed=0)
 
 
 def test_synthetic_source_and_global_arrays_keep_the_contract(tiny_config):
     import jax
     from jax.sharding import Mesh
 
-    it = pipeline.make_train_iterator(tiny_config, seed=0, process_index=0, process_count=1)
+    it = train_batches.make_train_iterator(tiny_config, seed=0, process_index=0, process_count=1)
     batch = next(it)
     check_batch(batch, tiny_config)
-    stats = pipeline.load_or_compute_statistics(tiny_config)      # synthetic actions are already normalised
+    stats = dataset_statistics.load_or_compute_statistics(tiny_config)      # synthetic actions are already normalised
     np.testing.assert_allclose(normalization.unnormalize_actions(batch["actions"], stats), batch["actions"],
                                atol=1e-6)
     mesh = Mesh(np.array(jax.devices()[:1]).reshape(1, 1), ("data", "fsdp"))

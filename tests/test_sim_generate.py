@@ -7,7 +7,7 @@ import pytest
 tfds = pytest.importorskip("tensorflow_datasets")
 
 from geovla_jax.shared.batch import check_batch  # noqa: E402
-from geovla_jax.data import pipeline  # noqa: E402
+from geovla_jax.data import train_batches  # noqa: E402
 from geovla_jax.sim import env as sim_env  # noqa: E402
 from geovla_jax.sim import expert, generate  # noqa: E402
 from geovla_jax.shared.transforms import model_inputs  # noqa: E402
@@ -68,7 +68,7 @@ def test_loader_reads_the_generated_dataset_into_model_batches(written):
     config.data.datasets = (("sim_rt", 1.0),)
     config.train.global_batch = 8
     config.data.shuffle_buffer = 16
-    batches = list(pipeline.make_train_iterator(config, seed=0, epochs=1, shuffle=False, with_frame_ids=True))
+    batches = list(train_batches.make_train_iterator(config, seed=0, epochs=1, shuffle=False, with_frame_ids=True))
     total = sum(len(b["frame_id"]) for b in batches)
     lengths = [tfds.builder_from_directory(result["path"]).info.splits["train"].num_examples]
     assert lengths == [len(TASKS)]

@@ -8,7 +8,7 @@ step as the latest readable one):
   config  the resolved config (JSON), including the VLM architecture read from an OpenVLA checkpoint
   assets  files the policy needs that live outside the config (JSON): the SentencePiece tokenizer,
           so a step directory alone serves `GeoVLAPolicy.load` without the OpenVLA directory
-  data    the data order's identity (JSON, `pipeline.data_state`): since the order is a pure function
+  data    the data order's identity (JSON, `data.order_plan.data_state`): since the order is a pure function
           of (seed, step), the state's step is the data position, and this says which data it is over
 Saving is asynchronous: training continues while arrays are written.
 """

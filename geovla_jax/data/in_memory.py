@@ -23,8 +23,9 @@ from collections.abc import Mapping
 import numpy as np
 
 from geovla_jax.shared import transforms
-from geovla_jax.data import normalization, rlds
+from geovla_jax.data import dataset_statistics, normalization, rlds
 from geovla_jax.data.rlds import DatasetError
+from geovla_jax.data.tokenizer import config_tokenizer
 
 NUMERIC_ROLES = ("image", "depth", "intrinsics", "extrinsics", "ee_pos", "ee_rot", "action")
 SAMPLER = "in-memory/epoch-permutation/v1"
@@ -62,8 +63,6 @@ class EpisodeSource:
     """All frames of a list of episodes as flat arrays, with batches drawn like the trainer wants them."""
 
     def __init__(self, episodes, config, name: str = "in_memory"):
-        from geovla_jax.data import pipeline
-
         self.config, self.name = config, name
         d, m = config.data, config.model
         f = d.features
@@ -109,18 +108,17 @@ class EpisodeSource:
         self.starts, self.lengths = np.asarray(starts), np.asarray(lengths)
         self.episode_of = np.repeat(np.arange(len(lengths)), lengths)
         self.step_of = np.arange(total) - self.starts[self.episode_of]
-        self.tokenizer = pipeline.make_tokenizer(config)
+        self.tokenizer = config_tokenizer(config)
         self._stats, self._perm = None, None
 
     def __len__(self):
         return len(self.action)
 
     def statistics(self) -> dict:
-        """{name: statistics}, the JSON `pipeline.load_or_compute_statistics` would write for these frames."""
+        """{name: statistics}, the JSON `dataset_statistics.load_or_compute_statistics` would write for these
+        frames."""
         if self._stats is None:
-            from geovla_jax.data import pipeline
-
-            self._stats = pipeline.statistics_from_columns(
+            self._stats = dataset_statistics.statistics_from_columns(
                 self.action, self.state, num_episodes=len(self.lengths), name=self.name, config=self.config)
             self._stats["fingerprint"] = self.fingerprint()
         return {self.name: self._stats}
@@ -180,7 +178,7 @@ class EpisodeSource:
             step += 1
 
     def data_state(self, global_batch: int, seed: int) -> dict:
-        """JSON identity of the order `batches` draws (cf. pipeline.data_state): it does not depend on the
+        """JSON identity of the order `batches` draws (cf. order_plan.data_state): it does not depend on the
         process count, since every process takes its rows of one global order."""
         return {"source": "in_memory", "sampler": SAMPLER, "seed": int(seed), "global_batch": int(global_batch),
                 "datasets": [{"name": self.name, "weight": 1.0, "fingerprint": self.fingerprint(),

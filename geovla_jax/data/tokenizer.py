@@ -153,3 +153,12 @@ def make_tokenizer(vlm_config_or_path, *, prompt_template: str = OPENVLA_PROMPT,
         raise ValueError(f"tokenizer: ids up to {max(tok.vocab_size - 1, tok.pad_id)} do not fit "
                          f"llm.vocab_size={llm.vocab_size}")
     return tok
+
+
+def config_tokenizer(config) -> PromptTokenizer:
+    """The prompt tokenizer a config names: its VLM's (`model.vlm`) with `data.prompt_template`.
+
+    What the batches and a policy built without a checkpoint use; a saved run's stored tokenizer is
+    `checkpoints.checkpoint_tokenizer`.
+    """
+    return make_tokenizer(config.model.vlm, prompt_template=config.data.prompt_template)

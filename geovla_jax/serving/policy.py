@@ -148,7 +148,7 @@ class GeoVLAPolicy:
         or not, host or device). They are turned once into the inference form (models/inference_form.py:
         weights cast to config.model.inference.param_dtype, layers unstacked, projections fused) and kept
         as `self.params`; the caller's arrays are not referenced afterwards."""
-        from geovla_jax.data import pipeline
+        from geovla_jax.data.tokenizer import config_tokenizer
 
         self.config = config
         self.model_config = inference_form.inference_config(config)   # the form `self.model` is built from
@@ -158,7 +158,7 @@ class GeoVLAPolicy:
                 raise ValueError(f"GeoVLAPolicy: no statistics for dataset {dataset!r}; have {sorted(stats)}")
             stats = stats[dataset]
         self.stats = normalization.dataset_stats(stats)   # one dataset's entry (un-normalisation bounds)
-        self.tokenizer = tokenizer if tokenizer is not None else pipeline.make_tokenizer(config)
+        self.tokenizer = tokenizer if tokenizer is not None else config_tokenizer(config)
         self.num_steps = config.diffusion.num_inference_steps if num_steps is None else num_steps
         self.cfg_scale = config.model.cfg_scale if cfg_scale is None else cfg_scale
         self.model = GeoVLA(self.model_config.model)

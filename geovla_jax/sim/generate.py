@@ -2,7 +2,7 @@
 
     python -m geovla_jax.sim.generate --suite=libero_spatial --episodes_per_task=50 --out=/data/tfds
 
-Writes dataset `--name` (default: the suite name) under `--out`, readable by `geovla_jax.data.pipeline`
+Writes dataset `--name` (default: the suite name) under `--out`, readable by `geovla_jax.data.train_batches`
 with `config.data.data_dir=OUT` and `config.data.datasets=(("<name>", 1.0),)`. Worlds are stepped in
 batches of `--batch` (task, init) pairs of one LIBERO scene each (a scene is one compiled model);
 episode k of a task uses initial state k % 50 (LIBERO's 50 fixed states) with fresh expert noise.

@@ -48,9 +48,9 @@ def check_config(config, resuming: bool = False) -> None:
             raise ConfigError(f"config.model.vlm.checkpoint={vlm.checkpoint!r} has no config.json: it is not an "
                               "HF-format OpenVLA checkpoint directory")
     if data.source == "rlds":
-        from geovla_jax.data import pipeline, tfds_dir
+        from geovla_jax.data import mixture, tfds_dir
         try:
-            pipeline.dataset_entries(config)
+            mixture.dataset_entries(config)
         except ValueError as err:
             raise ConfigError(str(err)) from None
         if not data.data_dir:
@@ -82,9 +82,9 @@ def with_vlm_architecture(config, vlm_source, where: str):
 
 def make_data(config, seed: int, start_step: int = 0, tokenizer=None):
     """(iterator of this process's numpy batches from `start_step` on, statistics dict)."""
-    from geovla_jax.data import pipeline
-    return (pipeline.make_train_iterator(config, seed=seed, start_step=start_step, tokenizer=tokenizer),
-            pipeline.load_or_compute_statistics(config))
+    from geovla_jax.data import dataset_statistics, train_batches
+    return (train_batches.make_train_iterator(config, seed=seed, start_step=start_step, tokenizer=tokenizer),
+            dataset_statistics.load_or_compute_statistics(config))
 
 
 def _injected(data, start: int):
@@ -158,7 +158,7 @@ def train(config, workdir: str, stop: StopSignal | None = None, progress: bool =
     from geovla_jax import checkpoints
     from geovla_jax.training import flops
     from geovla_jax.shared import parallel
-    from geovla_jax.data import pipeline
+    from geovla_jax.data import order_plan
     from geovla_jax.checkpoints import checkpoint_tokenizer
     from geovla_jax.training.step import Trainer
 
@@ -183,13 +183,13 @@ def train(config, workdir: str, stop: StopSignal | None = None, progress: bool =
     tokenizer = checkpoint_tokenizer(config, assets)
     mesh = parallel.make_mesh(config.train.mesh)
     batches, stats = (make_data(config, config.seed, start, tokenizer) if data is None else _injected(data, start))
-    data_state = pipeline.data_state(config, plan=getattr(batches, "plan", None)) if data is None else None
+    data_state = order_plan.data_state(config, plan=getattr(batches, "plan", None)) if data is None else None
     first = next(batches)
     trainer = Trainer(config, mesh, first)
     if latest is not None:
         state, _, saved_data = ckpt.restore(trainer.abstract_state)
         if data_state is not None:
-            pipeline.check_data_state(saved_data, data_state, allow_change=config.data.allow_order_change)
+            order_plan.check_data_state(saved_data, data_state, allow_change=config.data.allow_order_change)
         logging.warning("resumed from step %d", start)
     else:
         vlm_params = None
