@@ -47,4 +47,4 @@ def checkpoint_tokenizer(config, assets: dict):
 
     asset = assets.get(TOKENIZER_ASSET)
     proto = asset_bytes(asset, TOKENIZER_ASSET) if asset else None
-    return tokenizer.make_tokenizer(config.model.vlm, prompt_template=config.data.prompt_template, model_proto=proto)
+    return tokenizer.config_tokenizer(config, model_proto=proto)

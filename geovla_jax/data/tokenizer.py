@@ -155,10 +155,7 @@ def make_tokenizer(vlm_config_or_path, *, prompt_template: str = OPENVLA_PROMPT,
     return tok
 
 
-def config_tokenizer(config) -> PromptTokenizer:
-    """The prompt tokenizer a config names: its VLM's (`model.vlm`) with `data.prompt_template`.
-
-    What the batches and a policy built without a checkpoint use; a saved run's stored tokenizer is
-    `checkpoints.checkpoint_tokenizer`.
-    """
-    return make_tokenizer(config.model.vlm, prompt_template=config.data.prompt_template)
+def config_tokenizer(config, model_proto: bytes | None = None) -> PromptTokenizer:
+    """The prompt tokenizer a config names: its VLM's (`model.vlm`) with `data.prompt_template`, or the
+    SentencePiece model `model_proto` (a saved run's stored one: `checkpoints.checkpoint_tokenizer`)."""
+    return make_tokenizer(config.model.vlm, prompt_template=config.data.prompt_template, model_proto=model_proto)
