@@ -112,7 +112,7 @@ def dataset_name(args) -> str:
 
 def load_or_generate_data(args, log) -> list:
     from geovla_jax.data import in_memory
-    from geovla_jax.sim import generate
+    from geovla_jax.sim.tools import generate
 
     path = os.path.join(args.root, "data", dataset_name(args) + ".npz")
     if os.path.exists(path):

@@ -61,7 +61,7 @@ def demo_config(data_dir: str, steps: int):
 
 def ensure_dataset(cache: str, episodes_per_task: int) -> str:
     """Generate the expert dataset once; returns the TFDS data dir."""
-    from geovla_jax.sim import generate
+    from geovla_jax.sim.tools import generate
 
     marker = os.path.join(cache, DATASET, f"complete_{episodes_per_task}")
     if os.path.exists(marker):

@@ -55,7 +55,8 @@ def test_the_installed_wheel_imports_the_demo_and_its_configs_outside_the_checko
     probe = (
         "import geovla_jax\n"
         "from geovla_jax import demo, train_loop, evaluation, policy\n"
-        "from geovla_jax.sim import env, generate, suites\n"
+        "from geovla_jax.sim import env, suites\n"
+        "from geovla_jax.sim.tools import generate\n"
         "cfg = demo.demo_config('data', 3)\n"
         "assert cfg.train.steps == 3 and cfg.model.vlm.checkpoint == 'none', cfg.train.steps\n"
         "tasks = suites.get_suite(demo.DEMO_SUITE)\n"

@@ -5,7 +5,8 @@ import os
 
 import pytest
 
-from geovla_jax.sim import bddl, task_table
+from geovla_jax.sim import suites
+from geovla_jax.sim.tools import bddl, task_table
 
 TEXT = """(define (problem LIBERO_Kitchen_Tabletop_Manipulation)
   (:domain robosuite)
@@ -152,14 +153,14 @@ def _write_package(root, names):
 
 
 def test_table_command_writes_each_task_as_read_from_a_package(tmp_path):
-    names = {s: f"KITCHEN_SCENE{i + 1}_put_it_away" for i, s in enumerate(task_table.SUITES)}
+    names = {s: f"KITCHEN_SCENE{i + 1}_put_it_away" for i, s in enumerate(suites.SUITES)}
     names["libero_goal"] = "put_the_bowl_in_the_drawer"
     _write_package(str(tmp_path), names)
     out = tmp_path / "table.json"
     task_table.main([f"--source={tmp_path}", f"--out={out}"])
     text = out.read_text()
     assert len(text.splitlines()) == 5 + 3 * len(names)           # one line per task
-    table = task_table.load(str(out))
+    table = suites.load_table(str(out))
     goal = table["libero_goal"][0]
     assert goal["instruction"] == "put the bowl in the drawer" and goal["scene"] == "libero_goal"
     assert table["libero_10"][0]["scene"] == "KITCHEN_SCENE4"
@@ -177,7 +178,7 @@ def test_suite_map_must_name_every_suite():
 
 
 def test_committed_table_holds_libero_suites_in_order_with_resolvable_predicates():
-    table = task_table.load()
+    table = suites.load_table()
     assert {s: len(t) for s, t in table.items()} == {
         "libero_spatial": 10, "libero_object": 10, "libero_goal": 10, "libero_10": 10, "libero_90": 90}
     assert table["libero_spatial"][0]["instruction"] == \
@@ -197,4 +198,4 @@ def test_committed_table_holds_libero_suites_in_order_with_resolvable_predicates
 @pytest.mark.skipif(not os.environ.get("LIBERO_WHEEL"), reason="set LIBERO_WHEEL=hf_libero-0.1.4-py3-none-any.whl")
 def test_committed_table_equals_the_table_built_from_libero_files():
     built = task_table.build(os.environ["LIBERO_WHEEL"])
-    assert json.loads(task_table.dumps(built))["suites"] == task_table.load()
+    assert json.loads(task_table.dumps(built))["suites"] == suites.load_table()

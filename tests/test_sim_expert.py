@@ -4,9 +4,10 @@ import jax
 import numpy as np
 import pytest
 
-from geovla_jax.sim import bddl, layout, scene, suites, task_table, variations
+from geovla_jax.sim import layout, scene, suites, variations
 from geovla_jax.sim import env as sim_env
 from geovla_jax.sim import expert
+from geovla_jax.sim.tools import bddl
 
 N = 8
 
@@ -17,7 +18,7 @@ def envs():
 
 
 def test_suites_are_libero_tasks_in_libero_order_with_its_horizons(envs):
-    table = task_table.load()
+    table = suites.load_table()
     for s in suites.SUITES:
         tasks = envs[s].tasks
         assert [t.instruction for t in tasks] == [r["instruction"] for r in table[s]]

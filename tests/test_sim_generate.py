@@ -9,7 +9,8 @@ tfds = pytest.importorskip("tensorflow_datasets")
 from geovla_jax.shared.batch import check_batch  # noqa: E402
 from geovla_jax.data import pipeline  # noqa: E402
 from geovla_jax.sim import env as sim_env  # noqa: E402
-from geovla_jax.sim import expert, generate  # noqa: E402
+from geovla_jax.sim import expert  # noqa: E402
+from geovla_jax.sim.tools import generate  # noqa: E402
 from geovla_jax.shared.transforms import model_inputs  # noqa: E402
 
 SUITE, TASKS, N, SIZE = "libero_goal", (0, 7), 8, 32

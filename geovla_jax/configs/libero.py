@@ -126,7 +126,7 @@ OPENVLA_LIBERO = ("libero_spatial_no_noops", "libero_object_no_noops", "libero_g
 def _features(openvla: bool = False):
     """Feature map: role -> RLDS feature path ("steps/..." = per step, else per episode; "" = absent).
 
-    The GeoVLA layout (rlds_writer.py, sim/generate.py) is OpenVLA's LIBERO layout plus depth and
+    The GeoVLA layout (rlds_writer.py, sim/tools/generate.py) is OpenVLA's LIBERO layout plus depth and
     cameras, with Euler state; OpenVLA's own sets have no depth and axis-angle state[3:6].
     """
     return ml_collections.ConfigDict(dict(

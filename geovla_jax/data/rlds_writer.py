@@ -1,4 +1,4 @@
-"""Writes episodes as a TFDS dataset in the "geovla RLDS format" (what `geovla_jax.sim.generate` emits).
+"""Writes episodes as a TFDS dataset in the "geovla RLDS format" (what `geovla_jax.sim.tools.generate` emits).
 
 The format is the OpenVLA-style LIBERO RLDS layout extended with depth and camera fields, so one
 feature map in the config (`config.data.features`) reads both this and OpenVLA's LIBERO data.

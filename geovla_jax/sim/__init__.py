@@ -1,8 +1,8 @@
 """LIBERO's own task set (130 tasks, 5 suites) in MJX (DESIGN §4).
 
-  bddl.py           reader for LIBERO's BDDL task files (objects, fixtures, regions, init, goal, language)
-  task_table.py     CLI writing data/libero_tasks.json from LIBERO's BDDL files; load() reads it at run time
-  suites.py         the five suites in LIBERO's order: get_suite(name) -> [Task(.instruction, .goals, ...)]
+Run-time modules (what evaluation, training and serving import):
+  suites.py         the five suites in LIBERO's order: get_suite(name) -> [Task(.instruction, .goals, ...)];
+                    load_table() reads data/libero_tasks.json
   objects.py        LIBERO's object categories as boxes (size, colour, grasp point, regions)
   fixtures.py       tables, cabinets (3 drawers), stove (knob), microwave (door), rack, caddy, shelf
   layout.py         a scene's model spec and per-task tables (placements, slots, goal rows, expert order)
@@ -12,6 +12,9 @@
   predicates.py     On / In / Open / Close / TurnOn / TurnOff in JAX
   variations.py     height / scale / camera / support variations (reset(..., variation=...))
   expert.py         scripted expert (policy, run)
-  expert_report.py  CLI: the expert's success per task over the 50 initial states
-  generate.py       CLI: expert demonstrations -> RLDS TFDS dataset
+
+Offline commands (tools/, apart so that no run-time path imports them):
+  tools/task_table.py, tools/bddl.py   LIBERO's BDDL files -> data/libero_tasks.json
+  tools/generate.py                    expert demonstrations -> RLDS TFDS dataset (expert_episodes: as dicts)
+  tools/expert_report.py               the expert's success per task over the 50 initial states
 """

@@ -1,8 +1,8 @@
 """LIBERO's five suites as data: each task's instruction, scene, objects, fixtures, regions and goals.
 
 The facts come from `sim/data/libero_tasks.json` (written from LIBERO's BDDL files by
-`python -m geovla_jax.sim.task_table`), in LIBERO's suite order, so task i of a suite here is task i of
-LIBERO's suite, with LIBERO's instruction and goal predicates. Horizons are LIBERO's.
+`python -m geovla_jax.sim.tools.task_table`), in LIBERO's suite order, so task i of a suite here is task i
+of LIBERO's suite, with LIBERO's instruction and goal predicates. Horizons are LIBERO's.
 """
 
 from __future__ import annotations
@@ -10,11 +10,12 @@ from __future__ import annotations
 import dataclasses
 import functools
 import itertools
+import json
+import os
 import zlib
 
-from geovla_jax.sim import task_table
-
-SUITES = task_table.SUITES
+SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
+TABLE_PATH = os.path.join(os.path.dirname(__file__), "data", "libero_tasks.json")
 MAX_STEPS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520,
              "libero_90": 400}
 NUM_INITS = 50
@@ -22,11 +23,29 @@ MAX_GOALS = 3                # KITCHEN_SCENE8 "put both moka pots on the stove" 
 MAX_STAGES = 4               # goals plus the expert's own steps (opening a closed drawer before filling it)
 
 
+class TableError(ValueError):
+    """The task table or its sources are missing something; the message names what."""
+
+
+@functools.lru_cache(maxsize=None)
+def load_table(path: str = TABLE_PATH) -> dict:
+    """{suite: [task record, ...]} in LIBERO's order (see `tools.task_table.task_record` for the fields)."""
+    if not os.path.exists(path):
+        raise TableError(f"{path} is missing; write it with "
+                         "`python -m geovla_jax.sim.tools.task_table --source=WHEEL`")
+    with open(path) as f:
+        table = json.load(f)
+    missing = [s for s in SUITES if s not in table.get("suites", {})]
+    if missing:
+        raise TableError(f"{path}: lacks suite(s) {missing}; regenerate it")
+    return table["suites"]
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class Task:
     suite: str
     index: int
-    record: dict             # the table's facts (see task_table.task_record)
+    record: dict             # the table's facts (see tools.task_table.task_record)
 
     @property
     def name(self) -> str:
@@ -72,7 +91,7 @@ class Task:
 
 @functools.lru_cache(maxsize=None)
 def _suite(name: str) -> tuple:
-    records = task_table.load()[name]
+    records = load_table()[name]
     return tuple(Task(name, i, r) for i, r in enumerate(records))
 
 

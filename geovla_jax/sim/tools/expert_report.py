@@ -1,8 +1,8 @@
 """The scripted expert's success per task over LIBERO's 50 fixed initial states, as JSON and markdown.
 
-    nice -n 19 python -m geovla_jax.sim.expert_report --suite=libero_goal --out=runs/expert
-    python -m geovla_jax.sim.expert_report --suite=libero_90 --inits=10 --tasks=0,1,2   # a quick look
-    python -m geovla_jax.sim.expert_report --readme=README.md     # README's tables from the committed reports
+    nice -n 19 python -m geovla_jax.sim.tools.expert_report --suite=libero_goal --out=runs/expert
+    python -m geovla_jax.sim.tools.expert_report --suite=libero_90 --inits=10 --tasks=0,1,2   # a quick look
+    python -m geovla_jax.sim.tools.expert_report --readme=README.md     # README's tables from the committed reports
 
 Rolls the expert (`expert.run`, the generator's noise) on every (task, initial state k < --inits) of
 a suite, scene by scene in batches of --batch worlds, and writes `<out>/<suite>.json` (per task:
@@ -29,7 +29,7 @@ from geovla_jax.shared.files import write_json
 from geovla_jax.sim import env as sim_env
 from geovla_jax.sim import expert, suites
 
-REPORTS = os.path.join(os.path.dirname(__file__), "data", "expert_report")
+REPORTS = os.path.join(os.path.dirname(suites.TABLE_PATH), "expert_report")   # sim/data/expert_report
 BEGIN, END = "<!-- expert tables -->", "<!-- /expert tables -->"
 
 

@@ -1,36 +1,30 @@
-"""LIBERO's 130 task definitions as a data file, and the command that writes it from LIBERO's BDDL files.
+"""The command that writes LIBERO's 130 task definitions as a data file from LIBERO's BDDL files.
 
     pip download --no-deps hf-libero==0.1.4 -d /tmp/libero      # MIT licence; BDDL files only are read
-    python -m geovla_jax.sim.task_table --source=/tmp/libero/hf_libero-0.1.4-py3-none-any.whl
+    python -m geovla_jax.sim.tools.task_table --source=/tmp/libero/hf_libero-0.1.4-py3-none-any.whl
 
 reads `libero/libero/bddl_files/<suite>/<task>.bddl` and the suite order of
 `libero/libero/benchmark/libero_suite_task_map.py` (read as a literal, never imported) from the wheel
 or from an unpacked copy, and writes `geovla_jax/sim/data/libero_tasks.json`: per suite, in LIBERO's
 order, each task's facts — name, LIBERO's instruction (the file-name rule of LIBERO's benchmark) and the
 file's `(:language ...)`, scene, fixtures and objects with their categories, the regions that its
-predicates name with their ranges and yaw, init and goal predicates. At run time `load()` reads only that file (no package, no network).
-One task per line, so a regenerated table diffs by task.
+predicates name with their ranges and yaw, init and goal predicates. At run time `suites.load_table()`
+reads only that file (no package, no network). One task per line, so a regenerated table diffs by task.
 """
 
 from __future__ import annotations
 
 import argparse
 import ast
-import functools
 import json
 import os
 import zipfile
 
-from geovla_jax.sim import bddl
+from geovla_jax.sim.suites import SUITES, TABLE_PATH, TableError
+from geovla_jax.sim.tools import bddl
 
-SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
-TABLE_PATH = os.path.join(os.path.dirname(__file__), "data", "libero_tasks.json")
 BDDL_DIR = "libero/libero/bddl_files"
 SUITE_MAP = "libero/libero/benchmark/libero_suite_task_map.py"
-
-
-class TableError(ValueError):
-    """The task table or its sources are missing something; the message names what."""
 
 
 def _num(x: float) -> float:
@@ -113,19 +107,6 @@ def dumps(table: dict) -> str:
         lines.append("  ]" + ("," if k + 1 < len(SUITES) else ""))
     lines += [" }", "}"]
     return "\n".join(lines) + "\n"
-
-
-@functools.lru_cache(maxsize=None)
-def load(path: str = TABLE_PATH) -> dict:
-    """{suite: [task record, ...]} in LIBERO's order (see `task_record` for the fields)."""
-    if not os.path.exists(path):
-        raise TableError(f"{path} is missing; write it with `python -m geovla_jax.sim.task_table --source=WHEEL`")
-    with open(path) as f:
-        table = json.load(f)
-    missing = [s for s in SUITES if s not in table.get("suites", {})]
-    if missing:
-        raise TableError(f"{path}: lacks suite(s) {missing}; regenerate it")
-    return table["suites"]
 
 
 def main(argv=None):

@@ -1,6 +1,6 @@
 """Generate expert demonstrations of a suite as an RLDS TFDS dataset (geovla RLDS format).
 
-    python -m geovla_jax.sim.generate --suite=libero_spatial --episodes_per_task=50 --out=/data/tfds
+    python -m geovla_jax.sim.tools.generate --suite=libero_spatial --episodes_per_task=50 --out=/data/tfds
 
 Writes dataset `--name` (default: the suite name) under `--out`, readable by `geovla_jax.data.pipeline`
 with `config.data.data_dir=OUT` and `config.data.datasets=(("<name>", 1.0),)`. Worlds are stepped in
