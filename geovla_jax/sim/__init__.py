@@ -9,6 +9,7 @@ Run-time modules (what evaluation, training and serving import):
   scene.py          MJCF builder: one model per LIBERO scene
   camera.py         RGB-D: the tiled culled ray caster (render_batch; render_mjx_ray the reference)
   env.py            batched pure-functional env: make_env(suite).reset / step / observe / success
+  initial_state.py  the sampler of LIBERO-style initial states (env's reset): table regions, attachments
   predicates.py     On / In / Open / Close / TurnOn / TurnOff in JAX
   variations.py     height / scale / camera / support variations (reset(..., variation=...))
   expert.py         scripted expert (policy, run)

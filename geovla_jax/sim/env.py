@@ -13,6 +13,7 @@ to <= 5 cm and <= 0.5 rad, added to the current joint positions as position-actu
 `SUBSTEPS` MJX steps run under `lax.scan`. Gripper > 0 closes: the fingers close, and if the
 end-effector is within `GRASP_RADIUS` of a grasp point (a slot object's, a drawer / door handle, the
 knob's lever tip) that grasp constraint switches on (see scene.py); gripper <= 0 opens and releases.
+Where each world's things start at reset is sampled by initial_state.py.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from geovla_jax.sim import camera, fixtures, layout, predicates, scene, suites, variations
+from geovla_jax.sim import camera, fixtures, initial_state, layout, predicates, scene, suites, variations
 
 SUBSTEPS = 5                                   # 5 x 10 ms = one 20 Hz control step
 ACTION_SCALE = np.array([0.05, 0.05, 0.05, 0.5, 0.5, 0.5], np.float32)
@@ -41,9 +42,6 @@ LIT = np.array([0.95, 0.35, 0.08, 1.0], np.float32)   # a burner whose knob is o
 # LIBERO's agentview camera relative to its table top: eye 0.66 m in front, 0.71 m up, pitched 39 degrees
 # down (so it looks at the table 0.22 m behind the centre), 45 degree vertical field of view.
 AGENTVIEW = dict(eye=(0.66, 0.0, 0.71), target=(-0.22, 0.0, 0.0), fovy_deg=45.0)
-MAX_DEPTH = 3                                  # placement levels: on a fixture, on an object on it, ...
-CANDIDATES = 16                                # initial-placement draws per entity (rejection sampling)
-PLACE_MARGIN = 0.005                           # m kept between footprints at placement
 CORES_KEPT = 4                                 # compiled scenes alive at once (see get_core)
 _INERT = fixtures.Articulation("slide", (0, 0, 0), (1, 0, 0), (0, 0), (), (0, 0, 0), 0.0, 0.0, (0, 0))
 
@@ -65,11 +63,6 @@ class EnvState:
 
 def _quat_yaw(yaw):
     return jnp.stack([jnp.cos(yaw / 2), 0 * yaw, 0 * yaw, jnp.sin(yaw / 2)], -1)
-
-
-def _rot_z(yaw, v):
-    c, s = jnp.cos(yaw), jnp.sin(yaw)
-    return jnp.stack([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1], v[..., 2]], -1)
 
 
 def _quat_mul(a, b):
@@ -130,56 +123,11 @@ class Core:
             eq_data=fields["eq_data"])
 
     # ---- reset ----
-    def _place(self, key, arr):
-        """World poses (pos [E, 3], yaw [E]) of every entity and the articulations' joint values [A]."""
-        E = arr["ent_kind"].shape[0]
-        k_xy, k_yaw, k_range, k_jit, k_art = jax.random.split(key, 5)
-        which = jnp.minimum((jax.random.uniform(k_range, (E,)) * arr["ent_nranges"]).astype(jnp.int32),
-                            arr["ent_nranges"] - 1)
-        box = arr["ent_ranges"][jnp.arange(E), which]
-        cand = box[:, None, :2] + jax.random.uniform(k_xy, (E, CANDIDATES, 2)) * (box[:, None, 2:] - box[:, None, :2])
-        ylo, yhi = arr["ent_yaw"][:, :1], arr["ent_yaw"][:, 1:]
-        cyaw = ylo + jax.random.uniform(k_yaw, (E, CANDIDATES)) * (yhi - ylo)
-        # Rejection sampling as LIBERO's placement does: each table entity takes its first candidate whose
-        # footprint (world-axis box around the yawed footprint) clears those placed before it.
-        half = arr["ent_half"]
-
-        def world_half(h, yaw):
-            c, s = jnp.abs(jnp.cos(yaw)), jnp.abs(jnp.sin(yaw))
-            return jnp.stack([c * h[..., 0] + s * h[..., 1], s * h[..., 0] + c * h[..., 1]], -1)
-        on_table = arr["ent_kind"] == layout.PLACE_TABLE
-
-        def place_one(e, carry):          # a loop, not unrolled: one body to compile for any scene size
-            xy, yaw = carry
-            reach = world_half(half[e], cyaw[e])[:, None, :] + world_half(half, yaw)[None] + PLACE_MARGIN
-            hits = jnp.all(jnp.abs(cand[e][:, None, :] - xy[None]) < reach, -1) & (on_table & (jnp.arange(E) < e))[None]
-            pick = jnp.argmax(~jnp.any(hits, -1))
-            return xy.at[e].set(cand[e, pick]), yaw.at[e].set(cyaw[e, pick])
-        xy, yaw = jax.lax.fori_loop(0, E, place_one, (cand[:, 0], cyaw[:, 0]))
-        lo, hi = arr["art_init"][:, 0], arr["art_init"][:, 1]
-        q = lo + jax.random.uniform(k_art, lo.shape) * (hi - lo)
-        pos = jnp.concatenate([xy, arr["ent_dz"][:, None]], -1)
-        a = self.arts
-        art = jnp.maximum(arr["ent_art"], 0)
-        q_all = q if q.shape[0] else jnp.zeros(1)
-        offset = jnp.asarray(a["pos"])[art] + jnp.where(jnp.asarray(a["slide"])[art][:, None],
-                                                         jnp.asarray(a["axis"])[art] * q_all[art][:, None], 0.0)
-        offset = jnp.where((arr["ent_art"] >= 0)[:, None], offset, 0.0)
-        jitter = jax.random.uniform(k_jit, (E, 2), minval=-1.0, maxval=1.0) * arr["ent_jitter"][:, None]
-        local = arr["ent_local"] + offset + jnp.concatenate([jitter, jnp.zeros((E, 1))], -1)
-        attached = arr["ent_kind"] == layout.PLACE_ATTACHED
-        owner = jnp.maximum(arr["ent_owner"], 0)
-        for _ in range(MAX_DEPTH):
-            world = pos[owner] + _rot_z(yaw[owner], local) + jnp.stack([0 * yaw, 0 * yaw, arr["ent_dz"]], -1)
-            pos = jnp.where(attached[:, None], world, pos)
-            yaw = jnp.where(attached, yaw[owner], yaw)
-        return pos, yaw, q
-
     def _reset_world(self, key, arr, data0):
         idx, m, spec = self.index, self.model, self.spec
         X, F = len(spec.fixtures), spec.slots
         k_place, k_hand = jax.random.split(key)
-        pos, yaw, q = self._place(k_place, arr)
+        pos, yaw, q = initial_state.place(k_place, arr, self.arts)
         present = arr["ent_kind"] != layout.PLACE_ABSENT
         static = present.at[X:].set(present[X:] & (arr["obj_slot"] < 0))
         hidden = jnp.concatenate([pos[:, :2], jnp.full((pos.shape[0], 1), scene.HIDDEN_Z)], -1)
@@ -218,32 +166,8 @@ class Core:
         data = data0.replace(qpos=qpos, ctrl=ctrl, mocap_pos=mocap_pos, mocap_quat=mocap_quat)
         data = mjx.kinematics(mw, data)   # poses for observe/success; the first step runs the rest
         tops = jnp.where(static, pos[:, 2] + arr["ent_height"], 0.0)
-        task = dict(arr, clear_z=jnp.max(tops), goal_place=self._table_places(arr, pos, yaw, static))
+        task = dict(arr, clear_z=jnp.max(tops), goal_place=initial_state.table_places(arr, pos, yaw, static, X))
         return data, fields, self.cam.extrinsics(arr["cam_yaw"]), task
-
-    def _table_places(self, arr, pos, yaw, static):
-        """Place points of goals into table regions: the spot of the region (a 5 x 5 grid over it) whose
-        footprint for the moved object is farthest from the static things on the table (LIBERO's regions
-        are for round objects; our boxes would otherwise land on a neighbour)."""
-        X = len(self.spec.fixtures)
-        u = jnp.linspace(-0.8, 0.8, 5)
-        grid = jnp.stack(jnp.meshgrid(u, u, indexing="ij"), -1).reshape(-1, 2)           # [C, 2]
-        c, s = jnp.abs(jnp.cos(yaw)), jnp.abs(jnp.sin(yaw))
-        half = arr["ent_half"]
-        ent_half = jnp.stack([c * half[:, 0] + s * half[:, 1], s * half[:, 0] + c * half[:, 1]], -1)
-        low = static & (pos[:, 2] < 0.05)                                                  # on the table
-        out = arr["goal_place"]
-        for g in range(arr["goal_kind"].shape[0]):
-            obj = X + jnp.maximum(arr["slot_obj"][arr["goal_slot"][g]], 0)
-            spots = arr["goal_centre"][g] + grid * arr["goal_half"][g]                     # [C, 2]
-            gap = jnp.abs(spots[:, None] - pos[None, :, :2]) - half[obj][None, None] - ent_half[None]
-            clearance = jnp.max(gap, -1)                                                   # > 0: apart
-            clearance = jnp.min(jnp.where(low[None] & (jnp.arange(pos.shape[0]) != obj)[None], clearance, 1.0), -1)
-            score = jnp.minimum(clearance, 0.02) - 0.01 * jnp.linalg.norm(grid, axis=-1)
-            best = spots[jnp.argmax(score)]
-            table = (arr["goal_kind"][g] == layout.GOAL_IN) & (arr["goal_body"][g] == 0)
-            out = out.at[g, :2].set(jnp.where(table, best, out[g, :2]))
-        return out
 
     @functools.cached_property
     def reset_fn(self):
