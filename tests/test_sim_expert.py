@@ -1,5 +1,8 @@
 """LIBERO's suites in MJX: task facts, scenes, seeded initial states, variations, the scripted expert."""
 
+import gc
+import weakref
+
 import jax
 import numpy as np
 import pytest
@@ -181,3 +184,14 @@ def test_expert_adapts_to_geometric_variations(envs, variation):
     r = expert.run(envs["libero_object"], tasks, np.arange(N), jax.random.PRNGKey(3), variation=variation,
                    max_steps=MAX_TEST_STEPS)
     assert r["success"].mean() >= 7 / 8
+
+
+def test_the_experts_policy_is_built_once_per_scene_and_does_not_keep_the_scene_alive():
+    core = sim_env.get_core.__wrapped__("libero_goal", 32)        # a compiled scene outside get_core's cache
+    act = expert.policy(core)
+    assert expert.policy(core, 1.0) is act and expert.policy(core, noise_scale=1.0) is act
+    assert expert.policy(core, 0.5) is not act and core in expert.policy.entries
+    scene = weakref.ref(core)
+    del core
+    gc.collect()
+    assert scene() is None, "a cached policy keeps its evicted scene's compiled code alive"

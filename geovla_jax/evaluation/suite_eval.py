@@ -20,7 +20,7 @@ import numpy as np
 
 from geovla_jax.serving.strategies import OpenLoop, action_block
 from geovla_jax.shared.files import write_json, write_text
-from geovla_jax.sim import suites, variations
+from geovla_jax.sim import per_scene, suites, variations
 
 log = logging.getLogger(__name__)
 
@@ -56,6 +56,7 @@ def observation(env, state, task_ids) -> dict:
     return obs
 
 
+@per_scene.cache
 def block_runner(core, record: int = 0):
     """jit((state, actions [N, K, 7], success [N], length [N], t0, max_steps) -> (state, success, length,
     frames uint8 [K, record, H, W, 3])): K control steps of one action block as one scan.
@@ -63,14 +64,11 @@ def block_runner(core, record: int = 0):
     Per step as the step-by-step loop does it: the frame of the first `record` worlds before the step
     (rendered for those worlds only), the step, then the goal predicates; `length` takes the first step
     at which a world's goals hold, and steps at or past `max_steps` change neither (the block still has
-    one shape, hence one compile per block length). Kept in the scene's `core.jitted`, so it is let go
-    with the compiled scene (env.get_core keeps a few) and a suite's batches of one scene share it.
+    one shape, hence one compile per block length). Built once per (scene, record), so a suite's batches
+    of one scene share it, and released with the compiled scene (`sim.per_scene.cache`: weakly keyed by
+    the core, of which env.get_core keeps a few).
     """
     import jax.numpy as jnp
-
-    key = ("evaluation.block", record)
-    if key in core.jitted:
-        return core.jitted[key]
 
     def run(state, actions, success, length, t0, max_steps):
         def body(carry, action):
@@ -88,8 +86,7 @@ def block_runner(core, record: int = 0):
                                                            jnp.swapaxes(actions, 0, 1))
         return state, success, length, frames
 
-    core.jitted[key] = jax.jit(run)
-    return core.jitted[key]
+    return jax.jit(run)
 
 
 def rollout(env, policy, task_ids, init_ids, *, strategy=None, max_steps: int | None = None, variation=None,

@@ -13,6 +13,7 @@ Run-time modules (what evaluation, training and serving import):
   predicates.py     On / In / Open / Close / TurnOn / TurnOff in JAX
   variations.py     height / scale / camera / support variations (reset(..., variation=...))
   expert.py         scripted expert (policy, run)
+  per_scene.py      @cache for functions other modules jit per compiled scene, released with the scene
 
 Offline commands (tools/, apart so that no run-time path imports them):
   tools/task_table.py, tools/bddl.py   LIBERO's BDDL files -> data/libero_tasks.json

@@ -74,15 +74,17 @@ def _quat_mul(a, b):
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class Core:
-    """One scene's compiled model and its jitted reset / step / observe / success."""
+    """One scene's compiled model and its jitted reset / step / observe / success.
+
+    Other modules' functions jitted for a scene are cached by those modules (per_scene.cache), weakly
+    keyed by the Core, so they go when get_core lets the Core go."""
     spec: scene.SceneSpec
     model: mujoco.MjModel
     mx: mjx.Model
     index: scene.SceneIndex
     cam: camera.CameraSpec
     substeps: int
-    jitted: dict = dataclasses.field(default_factory=dict, repr=False)   # other modules' per-scene functions
-                                                                         # (expert.policy): they die with it
+
     @functools.cached_property
     def resizable(self) -> np.ndarray:
         return np.concatenate([self.index.slot_geoms.reshape(-1), [self.index.stand_geom]]).astype(int)

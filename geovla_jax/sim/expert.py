@@ -20,13 +20,12 @@ drawn from the expert's rng.
 
 from __future__ import annotations
 
-
 import flax.struct
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from geovla_jax.sim import layout, predicates
+from geovla_jax.sim import layout, per_scene, predicates
 from geovla_jax.sim.env import ACTION_SCALE, Core, EnvState
 
 WAIT = 3                   # control steps to hold while the gripper closes / opens
@@ -203,16 +202,14 @@ def _world_action(core: Core, data, task, es, noise_scale):
     return action.astype(jnp.float32), new
 
 
+@per_scene.cache
 def policy(core: Core, noise_scale: float = 1.0):
-    """Jitted (EnvState, ExpertState) -> (actions [N, 7], ExpertState), shared per core (kept in
-    `core.jitted`, so it is let go with the compiled scene)."""
-    key = ("expert", noise_scale)
-    if key not in core.jitted:
-        def act(state: EnvState, es: ExpertState):
-            per_world = jax.vmap(lambda d, t, e: _world_action(core, d, t, e, noise_scale))
-            return per_world(state.data, state.task, es)
-        core.jitted[key] = jax.jit(act)
-    return core.jitted[key]
+    """Jitted (EnvState, ExpertState) -> (actions [N, 7], ExpertState) of one scene, built once per
+    (core, noise_scale) and released with the compiled scene (see per_scene.cache)."""
+    def act(state: EnvState, es: ExpertState):
+        per_world = jax.vmap(lambda d, t, e: _world_action(core, d, t, e, noise_scale))
+        return per_world(state.data, state.task, es)
+    return jax.jit(act)
 
 
 def run(env, task_ids, init_ids, rng, *, max_steps: int | None = None, observe: bool = False,
