@@ -157,9 +157,9 @@ def _print_render(kind, row, extra=""):
 def caster_inputs(core, state):
     """(data, sizes, rgba, K, cams) of a batch of worlds, as `env.observe` hands them to the caster."""
     fields = state.model
-    n = fields["geom_size"].shape[0]
-    size = jax.vmap(lambda s: core.mx.geom_size.at[core.resizable].set(s))(fields["geom_size"])
-    rgba = jax.vmap(core.lit_rgba)(state.data, fields["geom_rgba"])
+    n = fields.geom_size.shape[0]
+    size = jax.vmap(lambda s: core.mx.geom_size.at[core.resizable].set(s))(fields.geom_size)
+    rgba = jax.vmap(core.lit_rgba)(state.data, fields.geom_rgba)
     return state.data, size, rgba, jnp.broadcast_to(core.cam.intrinsics(), (n, 3, 3)), state.cam_to_base
 
 

@@ -325,7 +325,7 @@ def test_env_observe_renders_each_world_as_mjx_ray_does(goal_env):
     core, K = goal_env.core, goal_env.core.cam.intrinsics()
 
     def world(d, fields):                       # the world's model with its burners drawn as observe does
-        return core.world_model(dict(fields, geom_rgba=core.lit_rgba(d, fields["geom_rgba"])))
+        return core.world_model(fields.replace(geom_rgba=core.lit_rgba(d, fields.geom_rgba)))
     ref = jax.jit(jax.vmap(lambda d, f, cam: camera.render_mjx_ray(world(d, f), d, K, cam, SIZE, SIZE)))
     image, depth = jax.device_get(ref(state.data, state.model, state.cam_to_base))
     close = np.abs(obs["depth"] - depth) <= 2e-6 * depth       # same geom, float32 rounding (as above)

@@ -45,8 +45,8 @@ def test_tasks_share_a_model_per_libero_scene_and_every_task_builds():
         spec = layout.scene_spec(name)
         model = scene.load_model(spec)
         index = scene.scene_index(model, spec)
-        arrays = layout.task_arrays(spec, index, tasks)
-        assert arrays["goal_is_goal"].sum(1).tolist() == [len(t.goals) for t in tasks], name
+        tables = layout.task_tables(spec, index, tasks)
+        assert tables.goal_is_goal.sum(1).tolist() == [len(t.goals) for t in tasks], name
         assert spec.slots == max(len(t.moved) for t in tasks) and model.nmocap == len(spec.objects) + 1
 
 
@@ -106,7 +106,7 @@ def test_initial_states_are_seeded_and_sampled_in_the_bddl_regions(envs):
         yaw = 2 * np.arctan2(q[3], q[0])
         assert min(abs(yaw - ylo), abs(yaw - yhi), abs(yaw - ylo - 2 * np.pi), abs(yaw - yhi + 2 * np.pi)) < 1e-4 or \
             ylo - 1e-4 <= yaw <= yhi + 1e-4, (w, e, yaw)
-        placed.setdefault(w, []).append((p[:2], np.asarray(a.task["ent_half"])[w, e], yaw))
+        placed.setdefault(w, []).append((p[:2], np.asarray(a.task.ent_half)[w, e], yaw))
     for items in placed.values():
         for i in range(len(items)):
             for j in range(i):
@@ -129,8 +129,8 @@ def test_variations_move_the_scene_as_specified(envs):
         np.testing.assert_allclose(stand_z, layers * variations.LAYER / 2 if layers else scene.HIDDEN_Z, atol=1e-6)
     big = env.reset(jax.random.PRNGKey(0), t, i, variation={"kind": "scale", "level": "L2"})
     slot_geoms = env.core.index.slot_geoms.size
-    np.testing.assert_allclose(np.asarray(big.model["geom_size"])[:, :slot_geoms],
-                               1.4 * np.asarray(base.model["geom_size"])[:, :slot_geoms], rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(big.model.geom_size)[:, :slot_geoms],
+                               1.4 * np.asarray(base.model.geom_size)[:, :slot_geoms], rtol=1e-6)
     spatial = envs["libero_spatial"]                               # task 3: the bowl starts on the cookie box
     on_box = spatial.reset(jax.random.PRNGKey(0), np.full(N, 3), i)
     bare = spatial.reset(jax.random.PRNGKey(0), np.full(N, 3), i, variation={"kind": "support", "level": "removed"})

@@ -36,7 +36,7 @@ def test_mjx_trajectory_with_grasps_contacts_and_a_drawer_matches_cpu_mj_step(go
         for w, (m, d) in zip((0, 1), worlds):
             d.ctrl[:] = np.asarray(state.data.ctrl[w])            # the env's controller output this step
             d.eq_active[:] = np.asarray(state.data.eq_active[w])  # its grasp toggle
-            m.eq_data[:] = np.asarray(state.model["eq_data"][w])  # and the weld pose it wrote at the grasp
+            m.eq_data[:] = np.asarray(state.model.eq_data[w])  # and the weld pose it wrote at the grasp
             for _ in range(core.substeps):
                 mujoco.mj_step(m, d)
             q = np.asarray(state.data.qpos[w])

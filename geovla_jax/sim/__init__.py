@@ -5,7 +5,7 @@ Run-time modules (what evaluation, training and serving import):
                     load_table() reads data/libero_tasks.json
   objects.py        LIBERO's object categories as boxes (size, colour, grasp point, regions)
   fixtures.py       tables, cabinets (3 drawers), stove (knob), microwave (door), rack, caddy, shelf
-  layout.py         a scene's model spec and per-task tables (placements, slots, goal rows, expert order)
+  layout.py         a scene's model spec and its TaskTables (placements, slots, goal rows in expert order)
   scene.py          MJCF builder: one model per LIBERO scene
   camera.py         RGB-D: the tiled culled ray caster (render_batch; render_mjx_ray the reference)
   env.py            batched pure-functional env: make_env(suite).reset / step / observe / success

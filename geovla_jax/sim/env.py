@@ -47,14 +47,42 @@ _INERT = fixtures.Articulation("slide", (0, 0, 0), (1, 0, 0), (0, 0), (), (0, 0,
 
 
 @flax.struct.dataclass
+class ModelFields:
+    """The model fields that differ between the worlds of one scene (`Core.world_model` writes them into
+    the compiled model): R = the slots' boxes then the stand, G geoms, F slots, X fixtures."""
+    geom_size: jax.Array      # [R, 3] half sizes of the slots' boxes and the stand (Core.resizable geoms)
+    geom_pos: jax.Array       # [R, 3] their positions in their bodies
+    geom_rgba: jax.Array      # [G, 4] every geom's colour (a slot's boxes take its object's)
+    body_ipos: jax.Array      # [F, 3] the slot bodies' centres of mass
+    body_pos: jax.Array       # [X, 3] the fixtures' placed positions
+    body_quat: jax.Array      # [X, 4] and orientations
+    eq_data: jax.Array        # [neq, mjNEQDATA] constraint data (a weld's pose is written at its grasp)
+
+
+@flax.struct.dataclass
+class Articulations:
+    """A scene's drawers, doors and knobs, each field [A] or [A, 3] (frames relative to the fixture root)."""
+    pos: np.ndarray           # [A, 3] joint anchor
+    axis: np.ndarray          # [A, 3] joint axis
+    slide: np.ndarray         # [A] bool prismatic (a drawer), else a hinge (a door, a knob)
+    handle: np.ndarray        # [A, 3] grasp point in the moving body's frame
+    lo: np.ndarray            # [A] joint range
+    hi: np.ndarray            # [A]
+    open_above: np.ndarray    # [A] Open / TurnOn holds above this joint value
+    closed_below: np.ndarray  # [A] Close / TurnOff holds below this one
+    owner_body: np.ndarray    # [A] int32 body of the fixture's root
+    qpos: np.ndarray          # [A] int32 qpos address of the joint
+    body: np.ndarray          # [A] int32 the moving body
+    eq: np.ndarray            # [A] int32 its grasp constraint
+
+
+@flax.struct.dataclass
 class EnvState:
     """Batched over worlds [N, ...]; `scene` names the compiled model the worlds belong to."""
     data: mjx.Data
-    model: dict               # per-world model fields (Core.world_model): the slots' and the stand's geom
-                              # size / pos [N, R, 3], geom_rgba [N, G, 4], slot body_ipos [N, F, 3],
-                              # fixture body_pos / body_quat [N, X, 3 | 4], eq_data [N, neq, mjNEQDATA]
+    model: ModelFields        # per-world model fields [N, ...]
     cam_to_base: jax.Array    # [N, 4, 4]
-    task: dict                # per-world task tables (layout.task_arrays rows) plus clear_z
+    task: layout.TaskTables   # per-world task tables [N, ...] (a row each; clear_z and goal_place set at reset)
     steps: jax.Array          # [N] int32 control steps taken
     task_id: jax.Array        # [N] int32 (index in the suite)
     init_id: jax.Array        # [N] int32
@@ -90,9 +118,9 @@ class Core:
         return np.concatenate([self.index.slot_geoms.reshape(-1), [self.index.stand_geom]]).astype(int)
 
     @functools.cached_property
-    def arts(self) -> dict:
-        """Per-articulation constants [A, ...] (frames relative to the fixture root). A scene without
-        articulations gets one inert row, so indexing stays static (no goal row ever points at it)."""
+    def arts(self) -> Articulations:
+        """Per-articulation constants. A scene without articulations gets one inert row, so indexing stays
+        static (no goal row ever points at it)."""
         idx = self.index
         names = idx.art_names or (None,)
         models = [fixtures.FIXTURES[dict(self.spec.fixtures)[n[0]]].articulations[n[1]] if n else None for n in names]
@@ -101,7 +129,7 @@ class Core:
         def col(fn, dtype=f32):
             return np.array([fn(m) if m is not None else fn(_INERT) for m in models], dtype)
         fixture_names = [n for n, _ in self.spec.fixtures]
-        return dict(
+        return Articulations(
             pos=col(lambda m: m.pos).reshape(-1, 3), axis=col(lambda m: m.axis).reshape(-1, 3),
             slide=col(lambda m: m.kind == "slide", bool), handle=col(lambda m: m.handle).reshape(-1, 3),
             lo=col(lambda m: m.range[0]), hi=col(lambda m: m.range[1]),
@@ -112,26 +140,26 @@ class Core:
             eq=np.asarray(idx.art_eq if len(idx.art_eq) else [0], np.int32))
 
     # ---- per-world model ----
-    def world_model(self, fields: dict):
-        """The model of one world (use under vmap): `fields` as in EnvState.model."""
+    def world_model(self, fields: ModelFields):
+        """The model of one world (use under vmap)."""
         g, idx = self.resizable, self.index
-        size = fields["geom_size"]
+        size = fields.geom_size
         return self.mx.replace(
-            geom_size=self.mx.geom_size.at[g].set(size), geom_pos=self.mx.geom_pos.at[g].set(fields["geom_pos"]),
-            geom_rgba=fields["geom_rgba"], geom_rbound=self.mx.geom_rbound.at[g].set(jnp.linalg.norm(size, axis=-1)),
-            body_ipos=self.mx.body_ipos.at[idx.slot_body].set(fields["body_ipos"]),
-            body_pos=self.mx.body_pos.at[idx.fixture_body].set(fields["body_pos"]),
-            body_quat=self.mx.body_quat.at[idx.fixture_body].set(fields["body_quat"]),
-            eq_data=fields["eq_data"])
+            geom_size=self.mx.geom_size.at[g].set(size), geom_pos=self.mx.geom_pos.at[g].set(fields.geom_pos),
+            geom_rgba=fields.geom_rgba, geom_rbound=self.mx.geom_rbound.at[g].set(jnp.linalg.norm(size, axis=-1)),
+            body_ipos=self.mx.body_ipos.at[idx.slot_body].set(fields.body_ipos),
+            body_pos=self.mx.body_pos.at[idx.fixture_body].set(fields.body_pos),
+            body_quat=self.mx.body_quat.at[idx.fixture_body].set(fields.body_quat),
+            eq_data=fields.eq_data)
 
     # ---- reset ----
-    def _reset_world(self, key, arr, data0):
+    def _reset_world(self, key, tables, data0):
         idx, m, spec = self.index, self.model, self.spec
         X, F = len(spec.fixtures), spec.slots
         k_place, k_hand = jax.random.split(key)
-        pos, yaw, q = initial_state.place(k_place, arr, self.arts)
-        present = arr["ent_kind"] != layout.PLACE_ABSENT
-        static = present.at[X:].set(present[X:] & (arr["obj_slot"] < 0))
+        pos, yaw, q = initial_state.place(k_place, tables, self.arts)
+        present = tables.ent_kind != layout.PLACE_ABSENT
+        static = present.at[X:].set(present[X:] & (tables.obj_slot < 0))
         hidden = jnp.concatenate([pos[:, :2], jnp.full((pos.shape[0], 1), scene.HIDDEN_Z)], -1)
         shown = jnp.where(static[:, None], pos, hidden)
         quat = _quat_yaw(yaw)
@@ -139,9 +167,9 @@ class Core:
         mocap_quat = jnp.zeros((m.nmocap, 4)).at[:, 0].set(1.0)
         mocap_pos = mocap_pos.at[idx.object_mocap].set(shown[X:])
         mocap_quat = mocap_quat.at[idx.object_mocap].set(quat[X:])
-        stand = arr["stand_obj"]
+        stand = tables.stand_obj
         stand_xy = pos[X + jnp.maximum(stand, 0), :2]
-        stand_pos = jnp.concatenate([stand_xy, jnp.where(stand >= 0, arr["stand_half"][2], scene.HIDDEN_Z)[None]])
+        stand_pos = jnp.concatenate([stand_xy, jnp.where(stand >= 0, tables.stand_half[2], scene.HIDDEN_Z)[None]])
         mocap_pos = mocap_pos.at[idx.stand_mocap].set(stand_pos)
 
         qpos = jnp.asarray(m.qpos0, jnp.float32)
@@ -149,7 +177,7 @@ class Core:
         qpos = qpos.at[idx.arm_qpos].set(jnp.concatenate([hand, jnp.zeros(3)]))
         qpos = qpos.at[idx.finger_qpos].set(scene.FINGER_OPEN)
         for k in range(F):
-            o = arr["slot_obj"][k]
+            o = tables.slot_obj[k]
             park = jnp.array([2.0 + 0.3 * k, 0.0, 1e-3])
             p = jnp.where(o >= 0, pos[X + jnp.maximum(o, 0)] + jnp.array([0, 0, 1e-4]), park)
             a = idx.slot_qpos[k]
@@ -157,25 +185,26 @@ class Core:
         if len(idx.art_qpos):
             qpos = qpos.at[idx.art_qpos].set(q)
 
-        fields = dict(
-            geom_size=jnp.concatenate([arr["slot_size"].reshape(-1, 3), arr["stand_half"][None]], 0),
-            geom_pos=jnp.concatenate([arr["slot_pos"].reshape(-1, 3), jnp.zeros((1, 3))], 0),
-            geom_rgba=jnp.asarray(m.geom_rgba).at[idx.slot_geoms.reshape(-1)].set(arr["slot_rgba"].reshape(-1, 4)),
-            body_ipos=arr["slot_ipos"], body_pos=shown[:X], body_quat=quat[:X],
+        fields = ModelFields(
+            geom_size=jnp.concatenate([tables.slot_size.reshape(-1, 3), tables.stand_half[None]], 0),
+            geom_pos=jnp.concatenate([tables.slot_pos.reshape(-1, 3), jnp.zeros((1, 3))], 0),
+            geom_rgba=jnp.asarray(m.geom_rgba).at[idx.slot_geoms.reshape(-1)].set(tables.slot_rgba.reshape(-1, 4)),
+            body_ipos=tables.slot_ipos, body_pos=shown[:X], body_quat=quat[:X],
             eq_data=jnp.asarray(m.eq_data, jnp.float32))
         mw = self.world_model(fields)
         ctrl = jnp.concatenate([qpos[idx.arm_qpos], jnp.full(2, scene.FINGER_OPEN)])
         data = data0.replace(qpos=qpos, ctrl=ctrl, mocap_pos=mocap_pos, mocap_quat=mocap_quat)
         data = mjx.kinematics(mw, data)   # poses for observe/success; the first step runs the rest
-        tops = jnp.where(static, pos[:, 2] + arr["ent_height"], 0.0)
-        task = dict(arr, clear_z=jnp.max(tops), goal_place=initial_state.table_places(arr, pos, yaw, static, X))
-        return data, fields, self.cam.extrinsics(arr["cam_yaw"]), task
+        tops = jnp.where(static, pos[:, 2] + tables.ent_height, 0.0)
+        goal_place = initial_state.table_places(tables, pos, yaw, static, X)
+        task = tables.replace(clear_z=jnp.max(tops), goal_place=goal_place)
+        return data, fields, self.cam.extrinsics(tables.cam_yaw), task
 
     @functools.cached_property
     def reset_fn(self):
-        def reset(keys, arrays, task_ids, init_ids):
+        def reset(keys, tables, task_ids, init_ids):
             data0 = mjx.make_data(self.mx)        # world-independent: made once, not per world
-            data, fields, cam, task = jax.vmap(self._reset_world, in_axes=(0, 0, None))(keys, arrays, data0)
+            data, fields, cam, task = jax.vmap(self._reset_world, in_axes=(0, 0, None))(keys, tables, data0)
             return EnvState(data=data, model=fields, cam_to_base=cam, task=task,
                             steps=jnp.zeros(keys.shape[0], jnp.int32), task_id=task_ids, init_id=init_ids,
                             scene=self.spec.name)
@@ -186,10 +215,10 @@ class Core:
         """World grasp points [F + A, 3] (slot objects, then handles) and which are live [F + A]."""
         idx = self.index
         sb = idx.slot_body
-        slots = data.xpos[sb] + jnp.einsum("kij,kj->ki", data.xmat[sb], task["slot_grasp"])
+        slots = data.xpos[sb] + jnp.einsum("kij,kj->ki", data.xmat[sb], task.slot_grasp)
         ab = idx.art_body
-        handles = data.xpos[ab] + jnp.einsum("kij,kj->ki", data.xmat[ab], jnp.asarray(self.arts["handle"]))
-        live = jnp.concatenate([task["slot_obj"] >= 0, jnp.ones(len(ab), bool)])
+        handles = data.xpos[ab] + jnp.einsum("kij,kj->ki", data.xmat[ab], jnp.asarray(self.arts.handle))
+        live = jnp.concatenate([task.slot_obj >= 0, jnp.ones(len(ab), bool)])
         return jnp.concatenate([slots, handles], 0), live
 
     def _step_world(self, data, fields, task, action):
@@ -214,12 +243,12 @@ class Core:
         rel_pos = jnp.einsum("ji,kj->ki", data.xmat[idx.hand_body], data.xpos[sb] - hand_pos)
         rel_quat = jax.vmap(lambda q: _quat_mul(hand_inv, q))(data.xquat[sb])
         rows = jnp.concatenate([jnp.zeros((len(sb), 3)), rel_pos, rel_quat, jnp.ones((len(sb), 1))], -1)
-        rows = jnp.pad(rows, ((0, 0), (0, fields["eq_data"].shape[-1] - rows.shape[-1])))   # mjNEQDATA may exceed 11
+        rows = jnp.pad(rows, ((0, 0), (0, fields.eq_data.shape[-1] - rows.shape[-1])))   # mjNEQDATA may exceed 11
         newly = new[:len(sb)] & ~active[:len(sb)]
-        eq_data = fields["eq_data"]
+        eq_data = fields.eq_data
         eq_data = eq_data.at[idx.slot_eq].set(jnp.where(newly[:, None], rows, eq_data[idx.slot_eq]))
-        fields = dict(fields, eq_data=eq_data)
-        widths = jnp.concatenate([task["slot_grip"], jnp.full(len(idx.art_eq), HANDLE_GRIP)])
+        fields = fields.replace(eq_data=eq_data)
+        widths = jnp.concatenate([task.slot_grip, jnp.full(len(idx.art_eq), HANDLE_GRIP)])
         finger = jnp.where(close, jnp.sum(jnp.where(new, widths, 0.0)), scene.FINGER_OPEN)
         data = data.replace(ctrl=jnp.concatenate([arm, jnp.stack([finger, finger])]),
                             eq_active=data.eq_active.at[eqs].set(new))
@@ -243,11 +272,11 @@ class Core:
         m.opt.jacobian = self.model.opt.jacobian
         f = jax.tree.map(lambda x: np.asarray(x[w]), state.model)
         g, idx = self.resizable, self.index
-        m.geom_size[g], m.geom_pos[g], m.geom_rgba[:] = f["geom_size"], f["geom_pos"], f["geom_rgba"]
-        m.geom_rbound[g] = np.linalg.norm(f["geom_size"], axis=-1)
-        m.body_ipos[idx.slot_body] = f["body_ipos"]
-        m.body_pos[idx.fixture_body], m.body_quat[idx.fixture_body] = f["body_pos"], f["body_quat"]
-        m.eq_data[:] = f["eq_data"]
+        m.geom_size[g], m.geom_pos[g], m.geom_rgba[:] = f.geom_size, f.geom_pos, f.geom_rgba
+        m.geom_rbound[g] = np.linalg.norm(f.geom_size, axis=-1)
+        m.body_ipos[idx.slot_body] = f.body_ipos
+        m.body_pos[idx.fixture_body], m.body_quat[idx.fixture_body] = f.body_pos, f.body_quat
+        m.eq_data[:] = f.eq_data
         d = mujoco.MjData(m)
         for name in ("qpos", "qvel", "ctrl", "mocap_pos", "mocap_quat", "eq_active"):
             getattr(d, name)[:] = np.asarray(getattr(state.data, name)[w])
@@ -267,7 +296,7 @@ class Core:
         idx = self.index
         if not len(idx.burner_geom):
             return rgba
-        on = data.qpos[idx.art_qpos[idx.burner_art]] > self.arts["open_above"][idx.burner_art]
+        on = data.qpos[idx.art_qpos[idx.burner_art]] > self.arts.open_above[idx.burner_art]
         return rgba.at[idx.burner_geom].set(jnp.where(on[:, None], jnp.asarray(LIT), rgba[idx.burner_geom]))
 
     @functools.cached_property
@@ -278,8 +307,8 @@ class Core:
         def observe(state: EnvState):
             # All worlds in one call: the caster chunks them itself (bounded memory at any batch size).
             fields = state.model
-            geom_size = jax.vmap(lambda s: self.mx.geom_size.at[self.resizable].set(s))(fields["geom_size"])
-            rgba = jax.vmap(self.lit_rgba)(state.data, fields["geom_rgba"])
+            geom_size = jax.vmap(lambda s: self.mx.geom_size.at[self.resizable].set(s))(fields.geom_size)
+            rgba = jax.vmap(self.lit_rgba)(state.data, fields.geom_rgba)
             image, depth = camera.render_batch(self.mx, state.data, K, state.cam_to_base, h, w,
                                                geom_size=geom_size, geom_rgba=rgba)
             n = image.shape[0]
@@ -322,7 +351,7 @@ class Env:
         self.tasks = suites.get_suite(suite)
         self.image_size, self.substeps = image_size, substeps
         self.scenes = tuple(dict.fromkeys(t.scene for t in self.tasks))
-        self._arrays = {}
+        self._tables = {}
 
     def core_of(self, scene_name: str) -> Core:
         return get_core(scene_name, self.image_size, self.substeps)
@@ -359,18 +388,18 @@ class Env:
     def instructions(self, task_ids) -> list[str]:
         return [self.tasks[int(t)].instruction for t in np.asarray(task_ids)]
 
-    def arrays(self, scene_name: str, variation=None) -> tuple[dict, dict]:
+    def task_tables(self, scene_name: str, variation=None) -> tuple[layout.TaskTables, dict]:
         """(task tables of this suite's tasks in `scene_name`, {suite task id: row})."""
         key = (scene_name, variations.key(variation))
-        if key not in self._arrays:
+        if key not in self._tables:
             ids = [i for i, t in enumerate(self.tasks) if t.scene == scene_name]
             tasks = [self.tasks[i] for i in ids]
             core = self.core_of(scene_name)
-            arr = layout.task_arrays(core.spec, core.index, tasks)
+            tables = layout.task_tables(core.spec, core.index, tasks)
             if variation is not None:
-                variations.apply(arr, tasks, core.spec, variation)
-            self._arrays[key] = (arr, {t: r for r, t in enumerate(ids)})
-        return self._arrays[key]
+                variations.apply(tables, tasks, core.spec, variation)
+            self._tables[key] = (tables, {t: r for r, t in enumerate(ids)})
+        return self._tables[key]
 
     def reset(self, rng, task_ids, init_ids, variation=None) -> EnvState:
         """Worlds for (task, init) pairs of one scene; init_id in [0, 50) is a fixed seeded state, < 0 draws
@@ -385,14 +414,14 @@ class Env:
             raise ValueError(f"reset: init_ids must be < {suites.NUM_INITS}, got {init_ids}")
         name = self.scene_of(task_ids)
         variations.require([self.tasks[int(t)] for t in dict.fromkeys(task_ids.tolist())], variation)
-        arr, row = self.arrays(name, variation)
+        tables, row = self.task_tables(name, variation)
         base = jax.random.PRNGKey(suites.suite_seed(self.suite))
         fresh = jax.random.split(rng, len(task_ids))
         keys = jnp.stack([fresh[k] if i < 0 else jax.random.fold_in(jax.random.fold_in(base, int(t)), int(i))
                           for k, (t, i) in enumerate(zip(task_ids, init_ids))])
         rows = np.array([row[int(t)] for t in task_ids])
-        arrays = {k: jnp.asarray(v[rows]) for k, v in arr.items()}
-        return self.core_of(name).reset_fn(keys, arrays, jnp.asarray(task_ids), jnp.asarray(init_ids))
+        world_tables = jax.tree.map(lambda v: jnp.asarray(v[rows]), tables)
+        return self.core_of(name).reset_fn(keys, world_tables, jnp.asarray(task_ids), jnp.asarray(init_ids))
 
     def step(self, state: EnvState, action) -> EnvState:
         return self.core_of(state.scene).step_fn(state, jnp.asarray(action, jnp.float32))

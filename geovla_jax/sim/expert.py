@@ -80,66 +80,66 @@ def _world_action(core: Core, data, task, es, noise_scale):
     q = data.qpos
     ee = q[idx.arm_qpos[:3]]
     ee_rpy = jnp.stack([q[idx.arm_qpos[5]], q[idx.arm_qpos[4]], q[idx.arm_qpos[3]]])
-    n_goals = jnp.sum(task["goal_kind"] != layout.GOAL_NONE)
+    n_goals = jnp.sum(task.goal_kind != layout.GOAL_NONE)
     # Closed loop over the rows: a stage whose row already holds is skipped when it starts, and once every
     # stage ran, a row that does not hold (a knob turned back, an object that fell) is done again.
-    holds = jnp.stack([predicates.goal_holds(g, task, data, idx, arts) for g in range(task["goal_kind"].shape[0])])
-    holds = holds | (task["goal_kind"] == layout.GOAL_NONE)
+    holds = jnp.stack([predicates.goal_holds(g, task, data, idx, arts) for g in range(task.goal_kind.shape[0])])
+    holds = holds | (task.goal_kind == layout.GOAL_NONE)
     skip = (es.phase == 0) & (es.stage < n_goals) & holds[jnp.minimum(es.stage, holds.shape[0] - 1)]
     retry = (es.stage >= n_goals) & ~holds.all() & (es.counter >= RETRY_AFTER)
     es = es.replace(stage=jnp.where(retry, jnp.argmin(holds), es.stage + skip),
                     counter=jnp.where(retry, 0, es.counter))
     done = es.stage >= n_goals
-    g = jnp.minimum(es.stage, task["goal_kind"].shape[0] - 1)
-    kind = task["goal_kind"][g]
+    g = jnp.minimum(es.stage, task.goal_kind.shape[0] - 1)
+    kind = task.goal_kind[g]
     is_pick = (kind == layout.GOAL_ON) | (kind == layout.GOAL_IN)
 
     # --- the slot object of a pick-and-place goal
-    k = task["goal_slot"][g]
+    k = task.goal_slot[g]
     sbody = jnp.asarray(idx.slot_body)[k]
     obj_pos, obj_mat = data.xpos[sbody], data.xmat[sbody]
     held = predicates.held(data, idx)[k]
-    grasp = obj_pos + obj_mat @ task["slot_grasp"][k] + es.offset
+    grasp = obj_pos + obj_mat @ task.slot_grasp[k] + es.offset
 
     # --- its destination: on an object, or a region of a body (table: the world body)
-    b = task["goal_obj"][g]
+    b = task.goal_obj[g]
     bbody = predicates.object_body(idx, task, b)
-    rbody = task["goal_body"][g]
+    rbody = task.goal_body[g]
     dbody = jnp.where(kind == layout.GOAL_ON, bbody, rbody)
     d_mat = data.xmat[dbody]
     place_local = jnp.where(kind == layout.GOAL_ON,
-                            jnp.stack([task["goal_place"][g, 0], 0.0, task["obj_top"][b]]), task["goal_place"][g])
+                            jnp.stack([task.goal_place[g, 0], 0.0, task.obj_top[b]]), task.goal_place[g])
     dest = data.xpos[dbody] + d_mat @ place_local
     # Hand relative to the object's origin: as held, or (once released) where its grasp point is.
-    carry = jnp.where(held, ee - obj_pos, obj_mat @ task["slot_grasp"][k])
+    carry = jnp.where(held, ee - obj_pos, obj_mat @ task.slot_grasp[k])
     place = dest + carry + jnp.array([0.0, 0.0, DROP])
     front = d_mat @ jnp.array([0.0, -1.0, 0.0])
-    pre = jnp.where(task["goal_front"][g], place + FRONT_CLEAR * front, place + jnp.array([0.0, 0.0, HOVER]))
+    pre = jnp.where(task.goal_front[g], place + FRONT_CLEAR * front, place + jnp.array([0.0, 0.0, HOVER]))
     below = jnp.maximum(carry[2], 0.0)
-    clear = task["clear_z"] + CLEAR
+    clear = task.clear_z + CLEAR
     travel_free = jnp.maximum(es.travel_z, clear)
     travel_held = jnp.maximum(es.travel_z, jnp.maximum(clear, dest[2] + HOVER) + below)
     travel = jnp.where(is_pick & (es.phase >= 3) & (es.phase <= 6), travel_held, travel_free)
 
     # --- an articulation goal
-    a = task["goal_art"][g]
-    arr = {name: jnp.asarray(v)[a] for name, v in arts.items()}
-    abody = arr["body"]
-    handle = data.xpos[abody] + data.xmat[abody] @ arr["handle"]
-    aq = q[arr["qpos"]]
-    owner_mat = data.xmat[arr["owner_body"]]
-    axis = owner_mat @ arr["axis"]
+    a = task.goal_art[g]
+    art = jax.tree.map(lambda v: jnp.asarray(v)[a], arts)
+    abody = art.body
+    handle = data.xpos[abody] + data.xmat[abody] @ art.handle
+    aq = q[art.qpos]
+    owner_mat = data.xmat[art.owner_body]
+    axis = owner_mat @ art.axis
     opening = kind == layout.GOAL_OPEN
-    aim = jnp.where(opening, jnp.minimum(arr["open_above"] + OPEN_MARGIN, arr["hi"] - 0.005), arr["lo"] - 0.03)
+    aim = jnp.where(opening, jnp.minimum(art.open_above + OPEN_MARGIN, art.hi - 0.005), art.lo - 0.03)
     slide_wp = handle + axis * jnp.clip(aim - aq, -0.05, 0.05)
     anchor = data.xpos[abody]
     radius = jnp.maximum(jnp.linalg.norm((handle - anchor) - axis * jnp.dot(handle - anchor, axis)), 1e-3)
     turn = jnp.clip(aim - aq, -TURN_STEP, TURN_STEP)
     turn = jnp.clip(turn, -0.06 / radius, 0.06 / radius)
     hinge_wp = anchor + _rotate(handle - anchor, axis, turn)
-    manip_wp = jnp.where(arr["slide"], slide_wp, hinge_wp)
-    manip_done = jnp.where(opening, aq > arr["open_above"], aq < arr["closed_below"])
-    art_held = data.eq_active[arr["eq"]]
+    manip_wp = jnp.where(art.slide, slide_wp, hinge_wp)
+    manip_done = jnp.where(opening, aq > art.open_above, aq < art.closed_below)
+    art_held = data.eq_active[art.eq]
 
     # --- waypoints per phase
     target = jnp.where(is_pick, grasp, handle)

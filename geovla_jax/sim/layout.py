@@ -1,7 +1,7 @@
 """From LIBERO task facts to a scene's model spec and per-task numpy tables (the data `env.reset` reads).
 
     spec = layout.scene_spec("KITCHEN_SCENE3")                  # what the scene's one model holds
-    arrays = layout.task_arrays(spec, index, tasks, variation)   # {name: [T, ...]} per task
+    tables = layout.task_tables(spec, index, tasks)              # TaskTables, each field [T, ...]
 
 Entities are the scene's fixtures then its objects. Each is placed as its task's `(:init ...)` says:
 on a table region (xy uniform in the BDDL ranges, yaw uniform in its yaw range), or attached to an
@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import functools
 
+import flax.struct
+import jax
 import numpy as np
 
 from geovla_jax.sim import fixtures, objects, scene, suites
@@ -25,6 +27,49 @@ PLACE_ABSENT, PLACE_TABLE, PLACE_ATTACHED = 0, 1, 2
 GOAL_NONE, GOAL_ON, GOAL_IN, GOAL_OPEN, GOAL_CLOSE = 0, 1, 2, 3, 4
 MAX_RANGES = 4
 SPREAD = 0.12            # m between the place points of two goals into the same region / onto one object
+
+
+@flax.struct.dataclass
+class TaskTables:
+    """Per-task tables of one scene, each field [T, ...] over its tasks (`task_tables`); env's reset takes one
+    row per world, so under vmap a field loses its leading axis. Entities (E) are the scene's fixtures (X),
+    then its objects (O); A articulations, F slots of P boxes, G = suites.MAX_STAGES goal rows."""
+    ent_kind: jax.Array       # [T, E] int32 PLACE_ABSENT / PLACE_TABLE / PLACE_ATTACHED
+    ent_ranges: jax.Array     # [T, E, MAX_RANGES, 4] table boxes (x0, y0, x1, y1) an entity's xy is drawn in
+    ent_nranges: jax.Array    # [T, E] int32 how many of those boxes are real
+    ent_yaw: jax.Array        # [T, E, 2] its yaw range (lo, hi)
+    ent_owner: jax.Array      # [T, E] int32 entity an attached one rests on / in (-1: none)
+    ent_local: jax.Array      # [T, E, 3] its place point in the owner's frame
+    ent_art: jax.Array        # [T, E] int32 articulation it moves with (an object in a drawer; -1: none)
+    ent_jitter: jax.Array     # [T, E] m of uniform xy jitter about that place point
+    ent_dz: jax.Array         # [T, E] m the entity is raised (on the height variation's stand)
+    ent_height: jax.Array     # [T, E] height of its model (what travel must clear)
+    ent_half: jax.Array       # [T, E, 2] half extents (x, y) of its footprint (`footprint`)
+    art_init: jax.Array       # [T, A, 2] range (lo, hi) of each articulation's initial joint value
+    obj_slot: jax.Array       # [T, O] int32 slot an object rides in (-1: static)
+    obj_top: jax.Array        # [T, O] height of its top surface above its origin (On goals)
+    slot_obj: jax.Array       # [T, F] int32 object in each slot (-1: none; the slot is parked)
+    slot_size: jax.Array      # [T, F, P, 3] half sizes of the slot's boxes (its object's parts, spares tiny)
+    slot_pos: jax.Array       # [T, F, P, 3] their positions in the slot body
+    slot_rgba: jax.Array      # [T, F, P, 4] their colours
+    slot_grasp: jax.Array     # [T, F, 3] grasp point in the slot body's frame
+    slot_grip: jax.Array      # [T, F] finger opening when grasping it
+    slot_ipos: jax.Array      # [T, F, 3] the slot body's centre of mass (its first part's centre)
+    stand_obj: jax.Array      # [T] int32 object standing on the stand (-1: no stand)
+    stand_half: jax.Array     # [T, 3] the stand's half sizes
+    goal_kind: jax.Array      # [T, G] int32 GOAL_NONE / ON / IN / OPEN / CLOSE, rows in the expert's order
+    goal_is_goal: jax.Array   # [T, G] bool one of LIBERO's goals (success needs it), not an added opening
+    goal_slot: jax.Array      # [T, G] int32 slot of the object a pick-and-place row moves
+    goal_obj: jax.Array       # [T, G] int32 object an On(a, object) row puts it on
+    goal_body: jax.Array      # [T, G] int32 body whose frame holds an In row's region (0: world, a table)
+    goal_centre: jax.Array    # [T, G, 2] that region's box: centre (x, y) in the body's frame
+    goal_half: jax.Array      # [T, G, 2] and half extents
+    goal_floor: jax.Array     # [T, G] height of the region's floor in that frame
+    goal_place: jax.Array     # [T, G, 3] where the expert puts the object (reset moves table ones to free spots)
+    goal_front: jax.Array     # [T, G] bool the region is reached from the fixture's front
+    goal_art: jax.Array       # [T, G] int32 articulation of an open / close row
+    cam_yaw: jax.Array        # [T] camera yaw about the scene centre, degrees (the camera variation)
+    clear_z: jax.Array        # [T] top of the tallest static thing: 0 here, set per world at reset
 
 
 class LayoutError(ValueError):
@@ -177,13 +222,13 @@ def _slot_look(cat: str, parts: int):
     return size, pos, rgba
 
 
-def task_arrays(spec: scene.SceneSpec, index: scene.SceneIndex, tasks) -> dict:
+def task_tables(spec: scene.SceneSpec, index: scene.SceneIndex, tasks) -> TaskTables:
     """Numpy tables [T, ...] of `tasks` (all of scene `spec`); see the module docstring."""
     T, X, O = len(tasks), len(spec.fixtures), len(spec.objects)
     E, A, F, P, G = X + O, len(index.art_names), spec.slots, spec.slot_parts, suites.MAX_STAGES
     names = _entity_names(spec)
     f32 = np.float32
-    out = dict(
+    out = TaskTables(
         ent_kind=np.zeros((T, E), np.int32), ent_ranges=np.zeros((T, E, MAX_RANGES, 4), f32),
         ent_nranges=np.ones((T, E), np.int32), ent_yaw=np.zeros((T, E, 2), f32),
         ent_owner=np.full((T, E), -1, np.int32), ent_local=np.zeros((T, E, 3), f32),
@@ -200,7 +245,7 @@ def task_arrays(spec: scene.SceneSpec, index: scene.SceneIndex, tasks) -> dict:
         goal_body=np.zeros((T, G), np.int32), goal_centre=np.zeros((T, G, 2), f32), goal_half=np.zeros((T, G, 2), f32),
         goal_floor=np.zeros((T, G), f32), goal_place=np.zeros((T, G, 3), f32), goal_front=np.zeros((T, G), bool),
         goal_art=np.zeros((T, G), np.int32),
-        cam_yaw=np.zeros((T,), f32),
+        cam_yaw=np.zeros((T,), f32), clear_z=np.zeros((T,), f32),
     )
     for t, task in enumerate(tasks):
         if task.scene != spec.name:
@@ -210,30 +255,30 @@ def task_arrays(spec: scene.SceneSpec, index: scene.SceneIndex, tasks) -> dict:
             raise LayoutError(f"{_where(task)} moves {len(moved)} objects; scene {spec.name} has {F} slots")
         for a, (owner, art_name) in enumerate(index.art_names):
             lo = fixtures.FIXTURES[dict(spec.fixtures)[owner]].articulations[art_name].range[0]
-            out["art_init"][t, a] = (lo, lo)
+            out.art_init[t, a] = (lo, lo)
         for atom in task.init:
             pred, args = atom[0], atom[1:]
             if pred in ("open", "turnon"):
                 a = articulation_of(spec, index, task, args[0])
                 owner, art_name = index.art_names[a]
-                out["art_init"][t, a] = fixtures.FIXTURES[dict(spec.fixtures)[owner]].articulations[art_name].open_init
+                out.art_init[t, a] = fixtures.FIXTURES[dict(spec.fixtures)[owner]].articulations[art_name].open_init
             elif pred in ("on", "in"):
                 _place(out, t, task, spec, index, names, *args)
         for e, name in enumerate(names):
             present = name in task.fixtures or name in task.objects
-            if present and out["ent_kind"][t, e] == PLACE_ABSENT:
+            if present and out.ent_kind[t, e] == PLACE_ABSENT:
                 raise LayoutError(f"{_where(task)}: {name} has no (On {name} ...) / (In ...) in :init")
-            out["ent_height"][t, e] = model_of(spec, name).height
-            out["ent_half"][t, e] = footprint(model_of(spec, name))
+            out.ent_height[t, e] = model_of(spec, name).height
+            out.ent_half[t, e] = footprint(model_of(spec, name))
         for k, obj in enumerate(moved):
             o = names.index(obj) - X
-            out["obj_slot"][t, o], out["slot_obj"][t, k] = k, o
+            out.obj_slot[t, o], out.slot_obj[t, k] = k, o
             model = objects.CATEGORIES[task.objects[obj]]
-            out["slot_size"][t, k], out["slot_pos"][t, k], out["slot_rgba"][t, k] = _slot_look(task.objects[obj], P)
-            out["slot_grasp"][t, k], out["slot_grip"][t, k] = model.grasp, model.grip
-            out["slot_ipos"][t, k] = model.parts[0].pos
+            out.slot_size[t, k], out.slot_pos[t, k], out.slot_rgba[t, k] = _slot_look(task.objects[obj], P)
+            out.slot_grasp[t, k], out.slot_grip[t, k] = model.grasp, model.grip
+            out.slot_ipos[t, k] = model.parts[0].pos
         for o, (name, cat) in enumerate(spec.objects):
-            out["obj_top"][t, o] = objects.CATEGORIES[cat].top
+            out.obj_top[t, o] = objects.CATEGORIES[cat].top
         _goals(out, t, task, spec, index, names)
     return out
 
@@ -243,21 +288,21 @@ def _place(out, t, task, spec, index, names, obj, where):
     region = task.regions.get(where)
     if region is not None and region["ranges"]:                         # a table region
         ranges = region["ranges"][:MAX_RANGES]
-        out["ent_kind"][t, e] = PLACE_TABLE
-        out["ent_ranges"][t, e, :len(ranges)] = ranges
-        out["ent_nranges"][t, e] = len(ranges)
-        out["ent_yaw"][t, e] = region["yaw"] or (0.0, 0.0)
+        out.ent_kind[t, e] = PLACE_TABLE
+        out.ent_ranges[t, e, :len(ranges)] = ranges
+        out.ent_nranges[t, e] = len(ranges)
+        out.ent_yaw[t, e] = region["yaw"] or (0.0, 0.0)
     elif where in task.objects:                                          # on top of another object
-        out["ent_kind"][t, e] = PLACE_ATTACHED
-        out["ent_owner"][t, e] = names.index(where)
-        out["ent_local"][t, e] = (0.0, 0.0, objects.CATEGORIES[task.objects[where]].top)
-        out["ent_jitter"][t, e] = 0.005
+        out.ent_kind[t, e] = PLACE_ATTACHED
+        out.ent_owner[t, e] = names.index(where)
+        out.ent_local[t, e] = (0.0, 0.0, objects.CATEGORIES[task.objects[where]].top)
+        out.ent_jitter[t, e] = 0.005
     elif region is not None:                                             # a part of a fixture / object
         owner, reg, art, _ = region_of(spec, index, region["target"], region["name"])
-        out["ent_kind"][t, e] = PLACE_ATTACHED
-        out["ent_owner"][t, e], out["ent_art"][t, e] = owner, art
-        out["ent_local"][t, e] = reg.place_point
-        out["ent_jitter"][t, e] = 0.005
+        out.ent_kind[t, e] = PLACE_ATTACHED
+        out.ent_owner[t, e], out.ent_art[t, e] = owner, art
+        out.ent_local[t, e] = reg.place_point
+        out.ent_jitter[t, e] = 0.005
     else:
         raise LayoutError(f"{_where(task)}: cannot place {obj} at {where!r}")
 
@@ -271,25 +316,25 @@ def _goals(out, t, task, spec, index, names):
     goals = [atom for atom, _ in stages]
     dests = [g[2] for g in goals if g[0] in ("on", "in")]
     for g, (atom, is_goal) in enumerate(stages):
-        out["goal_is_goal"][t, g] = is_goal
+        out.goal_is_goal[t, g] = is_goal
         pred, args = atom[0], atom[1:]
         if pred in ("open", "close", "turnon", "turnoff"):
-            out["goal_kind"][t, g] = GOAL_OPEN if pred in ("open", "turnon") else GOAL_CLOSE
-            out["goal_art"][t, g] = articulation_of(spec, index, task, args[0])
+            out.goal_kind[t, g] = GOAL_OPEN if pred in ("open", "turnon") else GOAL_CLOSE
+            out.goal_art[t, g] = articulation_of(spec, index, task, args[0])
             continue
         a, b = args
-        out["goal_slot"][t, g] = task.moved.index(a)
+        out.goal_slot[t, g] = task.moved.index(a)
         prev = sum(1 for gg in goals[:g] if gg[0] in ("on", "in") and gg[2] == b)
         share = (prev - (dests.count(b) - 1) / 2) * SPREAD          # side by side along the region's x
         if b in task.objects:                                             # On(a, object)
-            out["goal_kind"][t, g] = GOAL_ON
-            out["goal_obj"][t, g] = names.index(b) - X
-            out["goal_place"][t, g] = (share, 0.0, objects.CATEGORIES[task.objects[b]].top)
+            out.goal_kind[t, g] = GOAL_ON
+            out.goal_obj[t, g] = names.index(b) - X
+            out.goal_place[t, g] = (share, 0.0, objects.CATEGORIES[task.objects[b]].top)
             continue
         region = task.regions[b]
         if region["target"] in task.moved:
             raise LayoutError(f"{_where(task)}: {b!r} belongs to {region['target']}, which a goal also moves")
-        out["goal_kind"][t, g] = GOAL_IN
+        out.goal_kind[t, g] = GOAL_IN
         if region["ranges"]:                                              # a table region
             x0, y0, x1, y1 = region["ranges"][0]
             centre, half, floor, body, front = ((x0 + x1) / 2, (y0 + y1) / 2), ((x1 - x0) / 2, (y1 - y0) / 2), 0.0, 0, False
@@ -299,6 +344,6 @@ def _goals(out, t, task, spec, index, names):
             centre, half, floor, front = reg.centre[:2], reg.half[:2], reg.floor, reg.front
             px, py, pz = reg.place_point
             place = (px + share, py, pz)
-        out["goal_body"][t, g] = body
-        out["goal_centre"][t, g], out["goal_half"][t, g], out["goal_floor"][t, g] = centre, half, floor
-        out["goal_place"][t, g], out["goal_front"][t, g] = place, front
+        out.goal_body[t, g] = body
+        out.goal_centre[t, g], out.goal_half[t, g], out.goal_floor[t, g] = centre, half, floor
+        out.goal_place[t, g], out.goal_front[t, g] = place, front

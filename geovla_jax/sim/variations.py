@@ -15,7 +15,7 @@ camera  (0, 15, 30, 45): the camera eye rotated by that many degrees about the v
 support (with, removed): the object the manipulated object starts on (the cookie box or the ramekin
         of libero_spatial) is taken away, so it starts on the table where its support stood.
         Needs a task whose manipulated object starts on another object.
-Variations only edit the task tables (layout.task_arrays); the compiled step is the same.
+Variations only edit the task tables (layout.task_tables); the compiled step is the same.
 """
 
 from __future__ import annotations
@@ -99,8 +99,8 @@ def require(tasks, variation) -> None:
             raise ValueError(f"variation {kind!r}: task {task.suite}[{task.index}] ({task.instruction!r}) {why}")
 
 
-def apply(arrays: dict, tasks, spec, variation) -> None:
-    """Edit the task tables of `layout.task_arrays` in place for one variation (tasks it cannot change
+def apply(tables: layout.TaskTables, tasks, spec, variation) -> None:
+    """Edit the task tables of `layout.task_tables` in place for one variation (tasks it cannot change
     are left as they are; `require` rejects them at reset)."""
     kind, level = _check(variation)
     X = len(spec.fixtures)
@@ -109,27 +109,27 @@ def apply(arrays: dict, tasks, spec, variation) -> None:
         if not applicable(task, kind):
             continue
         if kind == "camera":
-            arrays["cam_yaw"][t] = CAMERA_LEVELS[level]
+            tables.cam_yaw[t] = CAMERA_LEVELS[level]
         elif kind == "scale":
             s = SCALE_LEVELS[level]
             for name in ("slot_size", "slot_pos", "slot_grasp", "slot_ipos"):
-                arrays[name][t, 0] *= s
-            arrays["slot_grip"][t, 0] = min(arrays["slot_grip"][t, 0] * s, 0.04)
-            arrays["obj_top"][t, arrays["slot_obj"][t, 0]] *= s
+                getattr(tables, name)[t, 0] *= s
+            tables.slot_grip[t, 0] = min(tables.slot_grip[t, 0] * s, 0.04)
+            tables.obj_top[t, tables.slot_obj[t, 0]] *= s
         elif kind == "height":
             o = objs.index(target_container(task))
             h = HEIGHT_LEVELS[level] * LAYER
             if h > 0:
                 hx, hy = objects.CATEGORIES[dict(spec.objects)[objs[o]]].half_xy
-                arrays["stand_obj"][t] = o
-                arrays["stand_half"][t] = (hx + 0.01, hy + 0.01, h / 2)
-                arrays["ent_dz"][t, X + o] = h
+                tables.stand_obj[t] = o
+                tables.stand_half[t] = (hx + 0.01, hy + 0.01, h / 2)
+                tables.ent_dz[t, X + o] = h
         elif kind == "support" and level == "removed":
             moved, under = X + objs.index(task.moved[0]), X + objs.index(support_of(task))
             for name in ("ent_kind", "ent_ranges", "ent_nranges", "ent_yaw", "ent_owner", "ent_local", "ent_art",
                          "ent_jitter"):
-                arrays[name][t, moved] = arrays[name][t, under]
-            arrays["ent_kind"][t, under] = layout.PLACE_ABSENT
+                getattr(tables, name)[t, moved] = getattr(tables, name)[t, under]
+            tables.ent_kind[t, under] = layout.PLACE_ABSENT
     return None
 
 
