@@ -336,7 +336,7 @@ def test_env_observe_renders_each_world_as_mjx_ray_does(goal_env):
 def test_caster_names_the_geoms_it_cannot_render_and_the_input_of_the_wrong_shape():
     m = mujoco.MjModel.from_xml_string(PLANE_AND_BOX.replace('type="box"', 'type="cylinder"'))
     with pytest.raises(ValueError, match=r"geoms \[1\].*CYLINDER"):
-        camera.layout(m)
+        camera.geom_order(m)
     mx = mjx.put_model(mujoco.MjModel.from_xml_string(PLANE_AND_BOX))
     d = jax.tree_util.tree_map(lambda x: x[None], mjx.kinematics(mx, mjx.make_data(mx)))
     with pytest.raises(ValueError, match="geom_rgba has shape"):

@@ -20,7 +20,7 @@ first-in-type-order rule) for plane / sphere / capsule / box scenes, with much l
   - a block's slots are unrolled element-wise ops with a running (distance, rank) minimum, which XLA
     fuses into one pass over the rays (no [rays, geoms] buffer); worlds go through `lax.map` `chunk`
     at a time, so memory is bounded at any world count.
-The layout (ids per type, tie ranks) comes from the model's static geom types alone; sizes, colours,
+The geom order (ids per type, tie ranks) comes from the model's static geom types alone; sizes, colours,
 poses and camera are per world. `with_hits=True` reports ray-primitive tests per frame (the cost proxy).
 """
 
@@ -200,10 +200,10 @@ def render_mjx_ray(m: mjx.Model, d: mjx.Data, intrinsics, cam_to_base, height: i
                   height, width)
 
 
-# ---------------------------------------------------------------- static layout from the model
+# ---------------------------------------------------------------- static geom order from the model
 
 @dataclasses.dataclass(frozen=True)
-class Layout:
+class GeomOrder:
     """Static geom bookkeeping: ids per type in `mjx.ray`'s order, each geom's tie-break rank."""
     ids: dict                 # geom type -> int array of geom ids (ascending)
     rank: np.ndarray          # [G] position of each geom in mjx.ray's concatenation
@@ -211,7 +211,7 @@ class Layout:
     geom_type: np.ndarray     # [G]
 
 
-def layout(m) -> Layout:
+def geom_order(m) -> GeomOrder:
     """From an MjModel or mjx.Model; every geom counts (env.py calls mjx.ray with its defaults)."""
     gtype = np.asarray(m.geom_type).astype(int)
     bad = [g for g in range(len(gtype)) if gtype[g] not in TYPE_ORDER]
@@ -223,7 +223,7 @@ def layout(m) -> Layout:
     geom_of_rank = np.concatenate([ids[t] for t in TYPE_ORDER]).astype(np.int32)
     rank = np.empty_like(geom_of_rank)
     rank[geom_of_rank] = np.arange(len(gtype), dtype=np.int32)
-    return Layout(ids=ids, rank=rank, geom_of_rank=geom_of_rank, geom_type=gtype)
+    return GeomOrder(ids=ids, rank=rank, geom_of_rank=geom_of_rank, geom_type=gtype)
 
 
 def visible(geom_matid, mat_rgba, geom_rgba):
@@ -232,9 +232,9 @@ def visible(geom_matid, mat_rgba, geom_rgba):
     return jnp.where(geom_matid >= 0, mat_alpha != 0, geom_rgba[..., 3] != 0)
 
 
-def bound_radius(lay: Layout, size):
+def bound_radius(order: GeomOrder, size):
     """[.., G] bounding-sphere radius of each non-plane geom, inflated (planes: 0, never used)."""
-    t = jnp.asarray(lay.geom_type)
+    t = jnp.asarray(order.geom_type)
     r = jnp.select([t == SPHERE, t == CAPSULE, t == BOX],
                    [size[..., 0], size[..., 0] + size[..., 1], jnp.linalg.norm(size, axis=-1)], 0.0)
     return r * (1 + BOUND_REL) + BOUND_ABS
@@ -289,7 +289,7 @@ def _screen_candidates(ids, xpos, radius, vis, intrinsics, cam_to_base, tu, tv, 
     return vis[ids] & (back >= 0) & (meets | ~ahead), front
 
 
-def _cast_chunk(lay: Layout, xpos, xmat, size, vis, intrinsics, cam_to_base, height, width, tile, k_slots,
+def _cast_chunk(order: GeomOrder, xpos, xmat, size, vis, intrinsics, cam_to_base, height, width, tile, k_slots,
                 batch_tiles):
     """Nearest hits of C worlds: distance [C, H*W] (-1 = miss), geom id [C, H*W] (-1), and counters.
 
@@ -305,7 +305,7 @@ def _cast_chunk(lay: Layout, xpos, xmat, size, vis, intrinsics, cam_to_base, hei
     origin = jnp.einsum("cgji,cgj->cgi", xmat, cam_to_base[:, None, :3, 3] - xpos)   # geom-local eye
     # One row per geom (size 3, local eye 3, frame 9): a slot gathers a single [B, 15] block.
     table = jnp.concatenate([size, origin, xmat.reshape(n_world, -1, 9)], axis=-1)
-    rank = jnp.asarray(lay.rank)
+    rank = jnp.asarray(order.rank)
 
     def rays(k, rot, u, v):
         """Directions (3 x [.., P]) for intrinsics k [.., 3, 3], rotations rot [.., 3, 3] and pixels u, v
@@ -321,30 +321,31 @@ def _cast_chunk(lay: Layout, xpos, xmat, size, vis, intrinsics, cam_to_base, hei
 
     # Planes at every pixel, laid out [C, n_tiles, P] so that nothing depends on a constant index array.
     dense = rays(intrinsics[:, None], cam_to_base[:, None, :3, :3], jnp.asarray(tu)[None], jnp.asarray(tv)[None])
-    fills = (jnp.inf, len(lay.rank))                                  # a miss: no distance, no rank
+    fills = (jnp.inf, len(order.rank))                                # a miss: no distance, no rank
     best = tuple(jnp.full((n_world, n_tiles, n_pix), f, dt) for f, dt in zip(fills, (jnp.float32, jnp.int32)))
-    for g in lay.ids[PLANE]:
+    for g in order.ids[PLANE]:
         d = jnp.where(vis[:, g, None, None], dist(PLANE, table[:, g, None], dense), jnp.inf)
         best = _keep_nearest(best, d, rank[g])
     # `cap` spare rows at the end take the writes of a batch's empty slots, so scatters never collide.
     best = tuple(jnp.concatenate([b.reshape(rows, n_pix), jnp.full((cap, n_pix), f, b.dtype)])
                  for b, f in zip(best, fills))
 
-    radius = bound_radius(lay, size)
-    groups = []          # (type, k, blocks, order [rows, L] geom ids, near [rows, L] depths, inf past the list)
+    radius = bound_radius(order, size)
+    groups = []          # (type, k, blocks, sorted_ids [rows, L] geom ids nearest first, near [rows, L] depths,
+                         #  inf past the list)
     for t in TYPE_ORDER[1:]:
-        ids = lay.ids[t]
+        ids = order.ids[t]
         if not len(ids):
             continue
         cand, front = jax.vmap(_screen_candidates, (None, 0, 0, 0, 0, 0, None, None, None))(
             ids, xpos, radius, vis, intrinsics, cam_to_base, tu, tv, tile)
         near = jnp.where(cand, front[:, None, :], jnp.inf).reshape(rows, len(ids))
-        order = jnp.argsort(near, axis=1)
+        by_depth = jnp.argsort(near, axis=1)
         k = min(k_slots, len(ids))
         blocks = -(-len(ids) // k)
         pad = ((0, 0), (0, (blocks + 1) * k - len(ids)))     # a spare block of non-candidates past the end
-        groups.append((t, k, blocks, jnp.pad(jnp.asarray(ids)[order], pad),
-                       jnp.pad(jnp.take_along_axis(near, order, 1), pad, constant_values=jnp.inf)))
+        groups.append((t, k, blocks, jnp.pad(jnp.asarray(ids)[by_depth], pad),
+                       jnp.pad(jnp.take_along_axis(near, by_depth, 1), pad, constant_values=jnp.inf)))
 
     def tile_bound(best_d):
         """Farthest current hit of each row [rows]; inf while any of its rays misses."""
@@ -366,19 +367,19 @@ def _cast_chunk(lay: Layout, xpos, xmat, size, vis, intrinsics, cam_to_base, hei
     def round_(carry):
         r, best, counts = carry
         bound = tile_bound(best[0])
-        for t, k, blocks, order, near in groups:
+        for t, k, blocks, sorted_ids, near in groups:
             todo = pending(r, bound, k, blocks, near)
             queue = jnp.nonzero(todo, size=rows + cap, fill_value=rows)[0]
             start = jnp.minimum(r, blocks) * k + jnp.arange(k)
 
-            def batch(b, state, t=t, k=k, order=order, near=near, queue=queue, start=start):
+            def batch(b, state, t=t, k=k, sorted_ids=sorted_ids, near=near, queue=queue, start=start):
                 best, counts = state
                 row = jax.lax.dynamic_slice_in_dim(queue, b * cap, cap)
                 full = row < rows
                 src = jnp.minimum(row, rows - 1)
                 dst = jnp.where(full, row, rows + jnp.arange(cap))
                 w, tl = src // n_tiles, src % n_tiles
-                geoms = order[src[:, None], start]                               # [cap, k]
+                geoms = sorted_ids[src[:, None], start]                          # [cap, k]
                 active = can_win(near[src[:, None], start], bound[src][:, None]) & full[:, None]
                 dirs = rays(intrinsics[w], cam_to_base[w, :3, :3], jnp.asarray(tu)[tl], jnp.asarray(tv)[tl])
                 mine = (best[0][dst], best[1][dst])
@@ -399,7 +400,7 @@ def _cast_chunk(lay: Layout, xpos, xmat, size, vis, intrinsics, cam_to_base, hei
         return jax.vmap(lambda x: _untile(x, height, width, tile))(a[:rows].reshape(n_world, n_tiles, n_pix))
     d, best_rank = per_world(best[0]), per_world(best[1])
     hit = jnp.isfinite(d)
-    gid = jnp.where(hit, jnp.asarray(lay.geom_of_rank)[jnp.minimum(best_rank, len(lay.rank) - 1)], -1)
+    gid = jnp.where(hit, jnp.asarray(order.geom_of_rank)[jnp.minimum(best_rank, len(order.rank) - 1)], -1)
     return jnp.where(hit, d, -1.0), gid, dict(rounds=r, active_tests=counts[0], computed_tests=counts[1],
                                              batches=counts[2])
 
@@ -423,7 +424,7 @@ def render_batch(m: mjx.Model, d: mjx.Data, intrinsics, cam_to_base, height: int
     chunk), and summed over chunks active_tests (ray-primitive tests of candidates that could win),
     computed_tests (those the batches computed, padding included) and batches.
     """
-    lay = layout(m)
+    order = geom_order(m)
     n, g = d.geom_xpos.shape[:2]
     args = dict(xpos=d.geom_xpos, xmat=d.geom_xmat,
                 size=_per_world(m.geom_size if geom_size is None else geom_size, n, 2),
@@ -433,21 +434,21 @@ def render_batch(m: mjx.Model, d: mjx.Data, intrinsics, cam_to_base, height: int
     names = dict(xpos="geom_xpos", xmat="geom_xmat", size="geom_size", rgba="geom_rgba", K="intrinsics",
                  cam="cam_to_base")
     for key, arr in args.items():
-        if arr.shape != want[key] or g != len(lay.rank):
+        if arr.shape != want[key] or g != len(order.rank):
             raise ValueError(f"camera.render_batch: {names[key]} has shape {arr.shape}, expected {want[key]} "
-                             f"for {n} worlds of the model's {len(lay.rank)} geoms")
+                             f"for {n} worlds of the model's {len(order.rank)} geoms")
     c = min(chunk, n)
     n_pad = -(-n // c) * c
     cap = batch_tiles or max(1, c * (-(-height // tile)) * (-(-width // tile)) // 8)
 
     def one_chunk(a):
         vis = visible(m.geom_matid, m.mat_rgba, a["rgba"])
-        dist, gid, counts = _cast_chunk(lay, a["xpos"], a["xmat"], a["size"], vis, a["K"], a["cam"], height,
+        dist, gid, counts = _cast_chunk(order, a["xpos"], a["xmat"], a["size"], vis, a["K"], a["cam"], height,
                                         width, tile, k_slots, cap)
 
         def shade(xpos, xmat, size, rgba, K, cam, dist, gid):
             origin, dirs = pixel_rays(K, cam, height, width)
-            return _shade(lay.geom_type, xpos, xmat, size, rgba, origin, dirs, dist, gid, height, width)
+            return _shade(order.geom_type, xpos, xmat, size, rgba, origin, dirs, dist, gid, height, width)
         image, depth = jax.vmap(shade)(a["xpos"], a["xmat"], a["size"], a["rgba"], a["K"], a["cam"], dist, gid)
         return image, depth, dict(dist=dist, gid=gid) if with_hits else {}, counts
 
