@@ -263,7 +263,7 @@ def task_tables(spec: scene.SceneSpec, index: scene.SceneIndex, tasks) -> TaskTa
                 owner, art_name = index.art_names[a]
                 out.art_init[t, a] = fixtures.FIXTURES[dict(spec.fixtures)[owner]].articulations[art_name].open_init
             elif pred in ("on", "in"):
-                _place(out, t, task, spec, index, names, *args)
+                _record_placement(out, t, task, spec, index, names, *args)
         for e, name in enumerate(names):
             present = name in task.fixtures or name in task.objects
             if present and out.ent_kind[t, e] == PLACE_ABSENT:
@@ -283,7 +283,8 @@ def task_tables(spec: scene.SceneSpec, index: scene.SceneIndex, tasks) -> TaskTa
     return out
 
 
-def _place(out, t, task, spec, index, names, obj, where):
+def _record_placement(out, t, task, spec, index, names, obj, where):
+    """Write where an (On obj where) / (In obj where) init atom puts `obj` into row t (initial_state samples it)."""
     e = names.index(obj)
     region = task.regions.get(where)
     if region is not None and region["ranges"]:                         # a table region
