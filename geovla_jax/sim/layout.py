@@ -31,9 +31,10 @@ SPREAD = 0.12            # m between the place points of two goals into the same
 
 @flax.struct.dataclass
 class TaskTables:
-    """Per-task tables of one scene, each field [T, ...] over its tasks (`task_tables`); env's reset takes one
-    row per world, so under vmap a field loses its leading axis. Entities (E) are the scene's fixtures (X),
-    then its objects (O); A articulations, F slots of P boxes, G = suites.MAX_STAGES goal rows."""
+    """Per-task tables of one scene, each field [T, ...] over its tasks (`task_tables`: numpy, which
+    variations edit in place); env's reset takes one row per world (jax arrays in EnvState.task, and a
+    field loses its leading axis under vmap). Entities (E) are the scene's fixtures (X), then its objects
+    (O); A articulations, F slots of P boxes, G = suites.MAX_STAGES goal rows."""
     ent_kind: jax.Array       # [T, E] int32 PLACE_ABSENT / PLACE_TABLE / PLACE_ATTACHED
     ent_ranges: jax.Array     # [T, E, MAX_RANGES, 4] table boxes (x0, y0, x1, y1) an entity's xy is drawn in
     ent_nranges: jax.Array    # [T, E] int32 how many of those boxes are real
