@@ -1,12 +1,16 @@
 """LIBERO's suites in MJX: task facts, scenes, seeded initial states, variations, the scripted expert."""
 
+import gc
+import weakref
+
 import jax
 import numpy as np
 import pytest
 
-from geovla_jax.sim import bddl, layout, scene, suites, task_table, variations
+from geovla_jax.sim import layout, scene, suites, variations
 from geovla_jax.sim import env as sim_env
 from geovla_jax.sim import expert
+from geovla_jax.sim.tools import bddl
 
 N = 8
 
@@ -17,7 +21,7 @@ def envs():
 
 
 def test_suites_are_libero_tasks_in_libero_order_with_its_horizons(envs):
-    table = task_table.load()
+    table = suites.load_table()
     for s in suites.SUITES:
         tasks = envs[s].tasks
         assert [t.instruction for t in tasks] == [r["instruction"] for r in table[s]]
@@ -41,8 +45,8 @@ def test_tasks_share_a_model_per_libero_scene_and_every_task_builds():
         spec = layout.scene_spec(name)
         model = scene.load_model(spec)
         index = scene.scene_index(model, spec)
-        arrays = layout.task_arrays(spec, index, tasks)
-        assert arrays["goal_is_goal"].sum(1).tolist() == [len(t.goals) for t in tasks], name
+        tables = layout.task_tables(spec, index, tasks)
+        assert tables.goal_is_goal.sum(1).tolist() == [len(t.goals) for t in tasks], name
         assert spec.slots == max(len(t.moved) for t in tasks) and model.nmocap == len(spec.objects) + 1
 
 
@@ -102,7 +106,7 @@ def test_initial_states_are_seeded_and_sampled_in_the_bddl_regions(envs):
         yaw = 2 * np.arctan2(q[3], q[0])
         assert min(abs(yaw - ylo), abs(yaw - yhi), abs(yaw - ylo - 2 * np.pi), abs(yaw - yhi + 2 * np.pi)) < 1e-4 or \
             ylo - 1e-4 <= yaw <= yhi + 1e-4, (w, e, yaw)
-        placed.setdefault(w, []).append((p[:2], np.asarray(a.task["ent_half"])[w, e], yaw))
+        placed.setdefault(w, []).append((p[:2], np.asarray(a.task.ent_half)[w, e], yaw))
     for items in placed.values():
         for i in range(len(items)):
             for j in range(i):
@@ -125,8 +129,8 @@ def test_variations_move_the_scene_as_specified(envs):
         np.testing.assert_allclose(stand_z, layers * variations.LAYER / 2 if layers else scene.HIDDEN_Z, atol=1e-6)
     big = env.reset(jax.random.PRNGKey(0), t, i, variation={"kind": "scale", "level": "L2"})
     slot_geoms = env.core.index.slot_geoms.size
-    np.testing.assert_allclose(np.asarray(big.model["geom_size"])[:, :slot_geoms],
-                               1.4 * np.asarray(base.model["geom_size"])[:, :slot_geoms], rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(big.model.geom_size)[:, :slot_geoms],
+                               1.4 * np.asarray(base.model.geom_size)[:, :slot_geoms], rtol=1e-6)
     spatial = envs["libero_spatial"]                               # task 3: the bowl starts on the cookie box
     on_box = spatial.reset(jax.random.PRNGKey(0), np.full(N, 3), i)
     bare = spatial.reset(jax.random.PRNGKey(0), np.full(N, 3), i, variation={"kind": "support", "level": "removed"})
@@ -180,3 +184,14 @@ def test_expert_adapts_to_geometric_variations(envs, variation):
     r = expert.run(envs["libero_object"], tasks, np.arange(N), jax.random.PRNGKey(3), variation=variation,
                    max_steps=MAX_TEST_STEPS)
     assert r["success"].mean() >= 7 / 8
+
+
+def test_the_experts_policy_is_built_once_per_scene_and_does_not_keep_the_scene_alive():
+    core = sim_env.get_core.__wrapped__("libero_goal", 32)        # a compiled scene outside get_core's cache
+    act = expert.policy(core)
+    assert expert.policy(core, 1.0) is act and expert.policy(core, noise_scale=1.0) is act
+    assert expert.policy(core, 0.5) is not act and core in expert.policy.entries
+    scene = weakref.ref(core)
+    del core
+    gc.collect()
+    assert scene() is None, "a cached policy keeps its evicted scene's compiled code alive"
