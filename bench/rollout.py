@@ -30,7 +30,7 @@ def host_loop(env, policy, t_ids, i_ids, k, max_steps):
     """The per-step loop evaluation.rollout replaced: three dispatches and a sync per control step."""
     import jax
     import numpy as np
-    from geovla_jax.evaluation.suite_eval import observation
+    from geovla_jax.evaluation import observation
     from geovla_jax.serving.strategies import OpenLoop
 
     strategy = OpenLoop(k)

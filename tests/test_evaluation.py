@@ -36,7 +36,7 @@ def env():
 @pytest.fixture(scope="module")
 def expert_run(env):
     """The scripted expert on 2 tasks x 2 episodes in evaluation order, with its actions recorded."""
-    from geovla_jax.evaluation.suite_eval import episode_pairs
+    from geovla_jax.evaluation import episode_pairs
     from geovla_jax.sim import expert
 
     pairs = episode_pairs(len(env.tasks), EPISODES, TASKS)
@@ -46,7 +46,7 @@ def expert_run(env):
 
 
 def test_episode_pairs_cover_tasks_times_fixed_initial_states():
-    from geovla_jax.evaluation.suite_eval import episode_pairs
+    from geovla_jax.evaluation import episode_pairs
 
     assert episode_pairs(10, 3, [4, 1]) == [(4, 0), (4, 1), (4, 2), (1, 0), (1, 1), (1, 2)]
     assert episode_pairs(2, 52)[50:53] == [(0, 0), (0, 1), (1, 0)]      # 50 fixed states, then wrap
@@ -55,7 +55,7 @@ def test_episode_pairs_cover_tasks_times_fixed_initial_states():
 
 
 def test_replaying_the_expert_reaches_the_experts_success(env, expert_run, tmp_path):
-    from geovla_jax.evaluation.suite_eval import evaluate
+    from geovla_jax.evaluation import evaluate
     from geovla_jax.serving.strategies import OpenLoop
 
     assert expert_run["success"].all()                  # the expert solves these 4 episodes
@@ -76,7 +76,7 @@ def test_replaying_the_expert_reaches_the_experts_success(env, expert_run, tmp_p
 def test_the_scanned_rollout_equals_a_step_by_step_loop(env, expert_run):
     """Blocks of 16 actions in one scan vs one host step at a time: same successes, first-success steps,
     policy calls and frames; 40 steps cut the third block (steps past max_steps change nothing)."""
-    from geovla_jax.evaluation.suite_eval import episode_pairs, observation, rollout
+    from geovla_jax.evaluation import episode_pairs, observation, rollout
     from geovla_jax.serving.strategies import OpenLoop
 
     pairs = episode_pairs(len(env.tasks), EPISODES, TASKS)
@@ -107,7 +107,7 @@ def test_the_scanned_rollout_equals_a_step_by_step_loop(env, expert_run):
 
 
 def test_random_actions_fall_short_of_the_expert(env):
-    from geovla_jax.evaluation.suite_eval import RandomPolicy, evaluate
+    from geovla_jax.evaluation import RandomPolicy, evaluate
 
     res = evaluate(RandomPolicy(seed=1), SUITE, episodes_per_task=EPISODES, task_ids=TASKS, env=env,
                    batch_size=4, max_steps=30, progress=False)
@@ -115,7 +115,7 @@ def test_random_actions_fall_short_of_the_expert(env):
 
 
 def test_a_split_batch_evaluates_every_episode_once_in_order(env):
-    from geovla_jax.evaluation.suite_eval import evaluate
+    from geovla_jax.evaluation import evaluate
 
     seen = []
 
@@ -134,7 +134,7 @@ def test_a_split_batch_evaluates_every_episode_once_in_order(env):
 
 
 def test_policy_output_of_the_wrong_shape_is_rejected(env):
-    from geovla_jax.evaluation.suite_eval import evaluate
+    from geovla_jax.evaluation import evaluate
 
     bad = type("Bad", (), {"act": lambda self, obs: np.zeros((len(obs["image"]), 16, 6), np.float32)})()
     with pytest.raises(ValueError, match=r"policy.act returned shape \(4, 16, 6\)"):
@@ -142,7 +142,7 @@ def test_policy_output_of_the_wrong_shape_is_rejected(env):
 
 
 def test_camera_sweep_evaluates_every_level_with_the_camera_moved(env):
-    from geovla_jax.evaluation.suite_eval import comparison_table, sweep_variation
+    from geovla_jax.evaluation import comparison_table, sweep_variation
 
     seen = {}
 
@@ -180,7 +180,7 @@ def test_camera_sweep_evaluates_every_level_with_the_camera_moved(env):
 
 
 def test_tables_and_report_files_hold_the_results(tmp_path):
-    from geovla_jax.evaluation.suite_eval import comparison_table, results_table, write_report
+    from geovla_jax.evaluation import comparison_table, results_table, write_report
 
     res = {"suite": "s", "episodes": 3, "successes": 2, "success_rate": 2 / 3,
            "tasks": [{"task_id": 0, "instruction": "open it", "episodes": 2, "successes": 2, "success_rate": 1.0},

@@ -13,7 +13,7 @@ order_plan.data_state / check_data_state, mixture.dataset_entries, tokenizer.con
                       geovla_jax/shared/transforms.py, the policy's own transforms)
   normalization       actions <-> [-1, 1] from dataset statistics (the policy un-normalises with it)
   tokenizer           instruction -> prompt ids (Llama SentencePiece or bytes)
-  rlds_writer         episodes -> a TFDS dataset in the geovla RLDS format (used by sim.generate)
+  rlds_writer         episodes -> a TFDS dataset in the geovla RLDS format (used by sim/tools/generate.py)
   synthetic           batches of the same structure without TensorFlow (tests, accelerator benchmarks)
   in_memory           episodes held in memory -> batches without TensorFlow (accelerator hosts, studies)
   toy_episodes        tiny episodes whose values name their origin (tests, loader benchmark)

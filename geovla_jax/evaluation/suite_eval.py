@@ -10,19 +10,16 @@ An episode succeeds when the suite's goal predicates hold at any control step be
 
 from __future__ import annotations
 
-import logging
 import os
 import time
 from typing import Callable
 
-import jax
 import numpy as np
 
-from geovla_jax.serving.strategies import OpenLoop, action_block, make_strategy
-from geovla_jax.shared.files import write_json, write_text
-from geovla_jax.sim import per_scene, suites, variations
-
-log = logging.getLogger(__name__)
+from geovla_jax.evaluation.reports import save_gif
+from geovla_jax.evaluation.rollout import rollout
+from geovla_jax.serving.strategies import OpenLoop, make_strategy
+from geovla_jax.sim import suites, variations
 
 
 class RandomPolicy:
@@ -54,95 +51,6 @@ def episode_pairs(num_tasks: int, episodes_per_task: int, task_ids=None) -> list
     if episodes_per_task < 1:
         raise ValueError(f"episodes_per_task must be >= 1, got {episodes_per_task}")
     return [(t, k % suites.NUM_INITS) for t in tasks for k in range(episodes_per_task)]
-
-
-def observation(env, state, task_ids) -> dict:
-    """The policy's view of a batch of worlds (numpy): RGB-D, camera, ee state, instructions."""
-    obs = jax.device_get(env.observe(state))
-    obs = {k: np.asarray(v) for k, v in obs.items()}
-    obs["instruction"] = env.instructions(task_ids)
-    return obs
-
-
-@per_scene.cache
-def block_runner(core, record: int = 0):
-    """jit((state, actions [N, K, 7], success [N], length [N], t0, max_steps) -> (state, success, length,
-    frames uint8 [K, record, H, W, 3])): K control steps of one action block as one scan.
-
-    Per step as the step-by-step loop does it: the frame of the first `record` worlds before the step
-    (rendered for those worlds only), the step, then the goal predicates; `length` takes the first step
-    at which a world's goals hold, and steps at or past `max_steps` change neither (the block still has
-    one shape, hence one compile per block length). Built once per (scene, record), so a suite's batches
-    of one scene share it, and released with the compiled scene (`sim.per_scene.cache`: weakly keyed by
-    the core, of which env.get_core keeps a few).
-    """
-    import jax.numpy as jnp
-
-    def run(state, actions, success, length, t0, max_steps):
-        def body(carry, action):
-            state, success, length, t = carry
-            frame = ()
-            if record:
-                head = jax.tree_util.tree_map(lambda x: x[:record], state)
-                frame = core.observe_fn(head)["image"]
-            state = core.step_fn(state, jnp.clip(action, -1.0, 1.0))
-            ok = core.success_fn(state) & (t < max_steps)
-            length = jnp.where(ok & ~success, t + 1, length)
-            return (state, success | ok, length, t + 1), frame
-
-        (state, success, length, _), frames = jax.lax.scan(body, (state, success, length, t0),
-                                                           jnp.swapaxes(actions, 0, 1))
-        return state, success, length, frames
-
-    return jax.jit(run)
-
-
-def rollout(env, policy, task_ids, init_ids, *, strategy=None, max_steps: int | None = None, variation=None,
-            record: int = 0) -> dict:
-    """One batch of worlds, closed loop until all succeeded or `max_steps` passed.
-
-    The strategy hands over every action it executes before its next query (`strategies.action_block`:
-    k actions of a chunk for open loop, one for the ensemble); those run on the device as one jitted scan,
-    so the host renders an observation only when the policy is queried and syncs once per block.
-    Returns success bool [N], length int [N] (control steps to the first success, else max_steps),
-    policy_calls, and `frames` uint8 [steps, record, H, W, 3] of the first `record` worlds.
-    """
-    import jax.numpy as jnp
-
-    strategy = strategy or OpenLoop(8)
-    strategy.reset()
-    task_ids, init_ids = np.asarray(task_ids), np.asarray(init_ids)
-    max_steps = max_steps or env.max_steps()
-    state = env.reset(jax.random.PRNGKey(0), task_ids, init_ids, variation=variation)
-    n = len(task_ids)
-    success = jnp.zeros(n, bool)
-    length = jnp.full(n, max_steps, jnp.int32)
-    run = block_runner(env.core_of(state.scene), record)
-    frames, calls, t = [], 0, 0
-
-    def query():
-        nonlocal calls
-        calls += 1
-        chunk = np.asarray(policy.act(observation(env, state, task_ids)))
-        if chunk.ndim != 3 or chunk.shape[0] != n or chunk.shape[2] != 7:
-            raise ValueError(f"policy.act returned shape {chunk.shape}; expected [B={n}, T, 7]")
-        return chunk
-
-    while t < max_steps:
-        actions = action_block(strategy, query)
-        if not np.isfinite(actions).all():
-            raise FloatingPointError(f"policy produced non-finite actions at step {t}")
-        state, success, length, block_frames = run(state, jnp.asarray(actions, jnp.float32), success, length,
-                                                   t, max_steps)
-        if record:
-            frames.append(np.asarray(block_frames)[:max_steps - t])
-        t += actions.shape[1]
-        if bool(success.all()):
-            break
-    out = dict(success=np.asarray(success), length=np.asarray(length), policy_calls=calls)
-    if record:   # up to the step at which the last world succeeded, as a step-by-step loop stops
-        out["frames"] = np.concatenate(frames)[:int(out["length"].max()) if out["success"].all() else max_steps]
-    return out
 
 
 def evaluate(policy, suite: str, *, episodes_per_task: int = 50, task_ids=None, variation=None,
@@ -205,52 +113,3 @@ def sweep_variation(policy, suite: str, kind: str, **kwargs) -> dict:
         raise ValueError(f"variation must be one of {variations.KINDS}, got {kind!r}")
     return {str(level): evaluate(policy, suite, variation={"kind": kind, "level": level}, **kwargs)
             for level in variations.levels(kind)}
-
-
-# ---------------------------------------------------------------- reports
-
-def results_table(results: dict, title: str | None = None) -> str:
-    """Markdown: one row per task, then the suite's row."""
-    lines = [f"### {title or results['suite']}", "", "| task | instruction | success | rate |",
-             "|---:|---|---:|---:|"]
-    for t in results["tasks"]:
-        lines.append(f"| {t['task_id']} | {t['instruction']} | {t['successes']}/{t['episodes']} | "
-                     f"{100 * t['success_rate']:.1f}% |")
-    lines.append(f"| **all** | {results['suite']} | {results['successes']}/{results['episodes']} | "
-                 f"**{100 * results['success_rate']:.1f}%** |")
-    return "\n".join(lines) + "\n"
-
-
-def comparison_table(named: dict, title: str) -> str:
-    """Markdown: rows = named results (e.g. policy vs random, or variation levels), columns = tasks."""
-    first = next(iter(named.values()))
-    task_ids = [t["task_id"] for t in first["tasks"]]
-    lines = [f"### {title}", "", "| | " + " | ".join(f"task {t}" for t in task_ids) + " | suite |",
-             "|---|" + "---:|" * (len(task_ids) + 1)]
-    for name, res in named.items():
-        rates = {t["task_id"]: t["success_rate"] for t in res["tasks"]}
-        cells = [f"{100 * rates[t]:.1f}%" for t in task_ids]
-        lines.append(f"| {name} | " + " | ".join(cells) + f" | **{100 * res['success_rate']:.1f}%** |")
-    return "\n".join(lines) + "\n"
-
-
-def write_report(out_dir: str, name: str, payload: dict, markdown: str) -> tuple[str, str]:
-    """`<out_dir>/<name>.json` and `<name>.md`; returns both paths."""
-    json_path, md_path = os.path.join(out_dir, f"{name}.json"), os.path.join(out_dir, f"{name}.md")
-    write_json(json_path, payload)
-    write_text(md_path, markdown)
-    return json_path, md_path
-
-
-def save_gif(frames: np.ndarray, path: str, fps: int = 20, scale: int = 4) -> str | None:
-    """frames uint8 [T, H, W, 3] -> animated GIF (nearest-upscaled `scale`x so small renders are visible)."""
-    try:
-        from PIL import Image
-    except ImportError:
-        log.warning("Pillow is not installed: no GIF written to %s", path)
-        return None
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    frames = np.repeat(np.repeat(np.asarray(frames, np.uint8), scale, axis=1), scale, axis=2)
-    images = [Image.fromarray(f) for f in frames]
-    images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
-    return path
