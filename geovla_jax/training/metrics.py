@@ -15,13 +15,10 @@ import json
 import logging
 import os
 
+from geovla_jax.checkpoints import config_to_json
 from geovla_jax.shared.errors import ConfigError
 
 log = logging.getLogger(__name__)
-
-
-def _config_dict(config) -> dict:
-    return json.loads(config.to_json_best_effort()) if hasattr(config, "to_json_best_effort") else dict(config)
 
 
 class MetricsWriter:
@@ -78,7 +75,7 @@ def _start_wandb(workdir: str, config):
         run_id = wandb.util.generate_id()
         with open(id_file, "w") as f:
             f.write(run_id)
-    kwargs = dict(project=config.log.wandb, id=run_id, resume="allow", dir=workdir, config=_config_dict(config),
+    kwargs = dict(project=config.log.wandb, id=run_id, resume="allow", dir=workdir, config=config_to_json(config),
                   name=os.path.basename(os.path.abspath(workdir)))
     if config.log.wandb_entity:
         kwargs["entity"] = config.log.wandb_entity
