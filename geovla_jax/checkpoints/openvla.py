@@ -73,9 +73,11 @@ def _vit_config(timm_id: str, overrides: dict, image_size: int, act: Optional[st
 
 
 def _default_base() -> ml_collections.ConfigDict:
-    """The non-architecture fields of `config.model.vlm` (configs/libero.py paper defaults)."""
-    return ml_collections.ConfigDict(dict(kind="prismatic", checkpoint="", max_text_len=48, freeze_vision=False,
-                                          freeze_llm=False, remat=True, scan_layers=True))
+    """The non-architecture fields of `config.model.vlm` (remat, scan, text length, freezing): the paper
+    config's, from configs/libero.py, the one source of every default."""
+    from geovla_jax.configs import libero
+
+    return ml_collections.ConfigDict(libero.get_config("paper").model.vlm.to_dict())
 
 
 def vlm_config_from_openvla(cfg: dict, base: Optional[ml_collections.ConfigDict] = None) -> ml_collections.ConfigDict:

@@ -161,7 +161,7 @@ def enable_compilation_cache(workdir: str) -> str | None:
 
 
 def _start_from(ckpt, config):
-    """(start step, config, assets): a GeoVLA checkpoint in the workdir wins (its VLM architecture and
+    """(the checkpoint step to resume from or None, config, assets): a GeoVLA checkpoint in the workdir wins (its VLM architecture and
     tokenizer; OpenVLA's weights are never read again); else the OpenVLA directory's architecture and
     tokenizer, its headers checked before anything compiles."""
     from geovla_jax import checkpoints
@@ -174,24 +174,25 @@ def _start_from(ckpt, config):
         return latest, config, assets
     check_config(config)
     if config.model.vlm.checkpoint in ("", "none"):
-        return 0, config, {}
+        return None, config, {}
     from geovla_jax.checkpoints import openvla
     config = with_vlm_architecture(config, openvla.read_vlm_config(config.model.vlm.checkpoint),
                                    config.model.vlm.checkpoint)
     openvla.check_files(config.model.vlm.checkpoint, config.model.vlm)   # headers only, before any compile
-    return 0, config, checkpoints.tokenizer_assets(config.model.vlm)
+    return None, config, checkpoints.tokenizer_assets(config.model.vlm)
 
 
-def _initial_state(trainer, ckpt, config, start: int, data_state):
-    """The state at `start`: restored from the checkpoint (its data order checked against this run's),
-    or fresh, with OpenVLA's weights read straight onto the VLM's shardings when configured."""
+def _initial_state(trainer, ckpt, config, resume_step: int | None, data_state):
+    """The state of `resume_step`'s checkpoint (its data order checked against this run's; a step-0
+    checkpoint too), or with none a fresh one, OpenVLA's weights read straight onto the VLM's shardings
+    when configured."""
     from geovla_jax.data import order_plan
 
-    if start:
-        state, _, saved_data = ckpt.restore(trainer.abstract_state)
+    if resume_step is not None:
+        state, _, saved_data = ckpt.restore(trainer.abstract_state, resume_step)
         if data_state is not None:
             order_plan.check_data_state(saved_data, data_state, allow_change=config.data.allow_order_change)
-        logging.warning("resumed from step %d", start)
+        logging.warning("resumed from step %d", resume_step)
         return state
     vlm_params = None
     if config.model.vlm.checkpoint not in ("", "none"):
@@ -233,13 +234,14 @@ def train(config, workdir: str, stop: StopSignal | None = None, progress: bool =
     if config.train.compilation_cache:
         enable_compilation_cache(workdir)
     ckpt = checkpoints.Checkpointer(workdir, config)
-    start, config, assets = _start_from(ckpt, config)
+    resume_step, config, assets = _start_from(ckpt, config)
+    start = resume_step or 0
     ckpt.config, ckpt.assets = config, assets     # saved with every step
     tokenizer = checkpoints.checkpoint_tokenizer(config, assets)
     trainer = Trainer(config, parallel.make_mesh(config.train.mesh))
     batches, stats = (make_data(config, config.seed, start, tokenizer) if data is None else _injected(data, start))
     data_state = order_plan.data_state(config, plan=getattr(batches, "plan", None)) if data is None else None
-    state = _initial_state(trainer, ckpt, config, start, data_state)
+    state = _initial_state(trainer, ckpt, config, resume_step, data_state)
 
     main = jax.process_index() == 0
     writer = MetricsWriter(workdir, config, is_main=main)

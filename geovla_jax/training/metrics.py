@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import uuid
 
 from geovla_jax.checkpoints import config_to_json
 from geovla_jax.shared.errors import ConfigError
@@ -72,7 +73,7 @@ def _start_wandb(workdir: str, config):
         with open(id_file) as f:
             run_id = f.read().strip()
     else:
-        run_id = wandb.util.generate_id()
+        run_id = uuid.uuid4().hex[:12]          # W&B run ids are [a-z0-9]
         with open(id_file, "w") as f:
             f.write(run_id)
     kwargs = dict(project=config.log.wandb, id=run_id, resume="allow", dir=workdir, config=config_to_json(config),
