@@ -29,6 +29,7 @@ def study(tmp_path_factory):
     return root, first
 
 
+@pytest.mark.slow
 def test_every_unit_runs_once_and_the_tables_pool_the_evaluation_files(study):
     root, first = study
     # full: base + camera 15/30/45 + height H1/H2/H3 (the basket raised); random: base only, no training.
@@ -52,6 +53,7 @@ def test_every_unit_runs_once_and_the_tables_pool_the_evaluation_files(study):
     assert camera["variation"] == {"kind": "camera", "level": 30}
 
 
+@pytest.mark.slow   # shares the slow test's module fixture
 def test_a_second_run_does_nothing_and_a_lost_unit_is_redone_alone(study):
     root, _ = study
     eval_dir = os.path.join(root, "runs", "full", "seed0", "eval")

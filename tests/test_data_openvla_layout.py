@@ -166,6 +166,7 @@ def test_mixed_rgb_only_rows_carry_no_point_map(published_dir):
     assert valid[depth_rows].any(1).all() and not valid[~depth_rows].any()
 
 
+@pytest.mark.slow
 def test_depth_and_rgb_only_datasets_train_together_from_one_config_on_two_process_shares(published_dir):
     """Both processes' rows (balanced frame shares of each dataset) make the global batch of the step."""
     import jax

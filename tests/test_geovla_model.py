@@ -61,6 +61,7 @@ def test_dropped_modalities_do_not_influence_their_features(tiny_batch, encoder)
     assert float(jnp.abs(f0[0] - f1[0]).max()) > 1e-6 and float(jnp.abs(f0[1] - f1[1]).max()) > 1e-6
 
 
+@pytest.mark.slow
 def test_tiny_geovla_overfits_one_batch(tiny_config, tiny_model, tiny_batch):
     model, params = tiny_model
     opt = optax.adamw(1e-3, weight_decay=0.0)

@@ -140,6 +140,7 @@ def test_a_tensor_of_the_wrong_shape_fails_before_anything_compiles_naming_tenso
     assert compiles == []
 
 
+@pytest.mark.slow
 def test_eight_device_fsdp_run_places_every_shard_from_the_file_then_finetunes(openvla_dir, tmp_path):
     """train.py on 8 fake CPU devices, every VLM param sharded (fsdp_min_bytes=1): the step-0 state, gathered
     from the 8 devices' shards, is the file's tensors; the resumed run then trains."""

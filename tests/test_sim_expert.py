@@ -165,12 +165,14 @@ def expert_results(envs):
     return out
 
 
+@pytest.mark.slow
 def test_expert_solves_sampled_tasks_of_representative_scenes(expert_results):
     rates = {s: float(r["success"].mean()) for s, r in expert_results.items()}
     assert min(rates.values()) >= 7 / 8, rates
     assert np.mean([r["success"] for r in expert_results.values()]) >= 0.95, rates
 
 
+@pytest.mark.slow   # shares the slow test's module fixture
 def test_expert_episodes_end_at_the_first_success_within_the_horizon(expert_results):
     for s, r in expert_results.items():
         ok = r["success"]

@@ -57,6 +57,7 @@ def _steps_saved(workdir):
 
 # The in-process tests come first: they compile the slim train step into the persistent cache, which
 # the train.py subprocesses below then read instead of compiling it again.
+@pytest.mark.slow
 def test_non_finite_steps_are_skipped_counted_and_then_stop_training(tmp_path):
     from geovla_jax.shared import parallel
     from geovla_jax.data.synthetic import synthetic_batch
@@ -77,6 +78,7 @@ def test_non_finite_steps_are_skipped_counted_and_then_stop_training(tmp_path):
     assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(state.params))
 
 
+@pytest.mark.slow
 def test_consecutive_non_finite_steps_stop_training_with_a_checkpoint_and_a_clear_error(tmp_path):
     from geovla_jax.training import loop
     from geovla_jax.data.synthetic import synthetic_batches, synthetic_statistics
@@ -91,6 +93,7 @@ def test_consecutive_non_finite_steps_stop_training_with_a_checkpoint_and_a_clea
     assert _steps_saved(tmp_path) == [2]
 
 
+@pytest.mark.slow
 def test_sigkill_at_random_points_then_resume_matches_an_uninterrupted_run(tmp_path, env, openvla_dir):
     """With OpenVLA weights loaded at the start, as the paper run does."""
     ref = tmp_path / "ref"
@@ -127,6 +130,7 @@ def test_sigkill_at_random_points_then_resume_matches_an_uninterrupted_run(tmp_p
         np.testing.assert_array_equal(x, y)
 
 
+@pytest.mark.slow
 def test_sigterm_saves_and_exits_zero_and_the_resume_reuses_the_compiled_step(tmp_path, env):
     """SIGTERM: a checkpoint at the next step boundary, exit 0. The run's own compilation cache (no
     JAX_COMPILATION_CACHE_DIR: it lives in <workdir>/xla_cache) then serves the resumed run: it adds no

@@ -63,6 +63,7 @@ def one_process_runs(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_fsdp_on_8_devices_matches_one_device(one_process_runs):
     sharded, meta = _load(str(one_process_runs / "fsdp8" / "run0"))
     single, _ = _load(str(one_process_runs / "single" / "run0"))
@@ -80,6 +81,7 @@ def test_parameters_of_at_least_4_mib_are_sharded_and_small_ones_replicated(one_
     assert small and not any("fsdp" in s for s in small)
 
 
+@pytest.mark.slow
 def test_two_processes_of_two_devices_match_one_process_of_four(one_process_runs, tmp_path):
     """Process 1 starts 35 s late: past the CPU collectives' 30 s patience, so the Trainer's
     compile-then-barrier is what keeps the first all-gather from failing (as it did in CI)."""
@@ -189,6 +191,7 @@ def test_resuming_at_step_5000_reads_the_data_from_step_5000_only(tmp_path):
         loop.train(_tiny(5003), str(tmp_path), data=(iter([batch(0)]), synthetic_statistics(config)), progress=False)
 
 
+@pytest.mark.slow
 def test_in_training_evaluation_runs_the_suite_and_logs_its_success(tmp_path):
     from geovla_jax.training import loop
     config = _tiny(2)
@@ -216,6 +219,7 @@ def test_paper_config_fails_fast_naming_the_fields_to_set(tmp_path):
         loop.check_config(config)
 
 
+@pytest.mark.slow
 def test_frozen_vision_and_llm_stay_fixed_while_the_rest_trains():
     from geovla_jax.shared import parallel
     from geovla_jax.data.synthetic import synthetic_batch
@@ -242,6 +246,7 @@ def _get(tree, path):
     return tree
 
 
+@pytest.mark.slow
 def test_tiny_model_loss_falls_on_a_real_rlds_dataset(tmp_path):
     from geovla_jax.training import loop
     from geovla_jax.data import rlds_writer

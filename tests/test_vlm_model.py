@@ -101,6 +101,7 @@ def test_right_padded_key_lengths_mask_exactly_like_the_key_mask(tiny):
         tiny["model"].apply(tiny["params"], tiny["pv"], tiny["ids"], tiny["mask"], np.ones(B, bool), right_padded=True)
 
 
+@pytest.mark.slow
 def test_remat_policy_reaches_the_blocks_and_keeps_the_gradient(tiny):
     cfg = tiny["cfg"].copy_and_resolve_references()
     cfg.remat_policy = "dots_with_no_batch_dims_saveable"
