@@ -71,6 +71,7 @@ def openvla_dir(tmp_path_factory):
     return path, tensors
 
 
+@pytest.mark.slow
 def test_finetune_starts_from_the_checkpoint_freezes_resumes_over_it_and_serves_alone(openvla_dir, tmp_path):
     """One user path: warm start (step 0 = the file's tensors, PEN/3DAE fresh), delete the OpenVLA dir,
     resume to step 2 with frozen vision (the GeoVLA checkpoint wins), then act from the GeoVLA checkpoint alone."""

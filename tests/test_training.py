@@ -72,6 +72,7 @@ def test_fsdp_on_8_devices_matches_one_device(one_process_runs):
     assert sharded["losses"][1] != sharded["losses"][0]  # the params really changed between steps
 
 
+@pytest.mark.slow   # the multi-device runs' fixture
 def test_parameters_of_at_least_4_mib_are_sharded_and_small_ones_replicated(one_process_runs):
     _, meta = _load(str(one_process_runs / "fsdp8" / "run0"))
     big = {k: s for k, s in meta["specs"].items() if meta["nbytes"][k] >= 4 * 2**20}
@@ -127,6 +128,7 @@ def _tensorboard_scalars(workdir) -> dict:
     return out
 
 
+@pytest.mark.slow
 def test_stopping_and_resuming_gives_identical_params_and_one_continuous_log(tmp_path):
     """The resumed run's weights equal an uninterrupted run's, and its logs continue the first run's:
     metrics.jsonl, TensorBoard and the same W&B run (offline mode, written under the workdir)."""
@@ -159,6 +161,7 @@ def test_stopping_and_resuming_gives_identical_params_and_one_continuous_log(tmp
     assert "5" in os.listdir(tmp_path / "b" / "checkpoints")
 
 
+@pytest.mark.slow
 def test_resuming_at_step_5000_reads_the_data_from_step_5000_only(tmp_path):
     """The loop positions its data source at the resumed step instead of replaying what was consumed."""
     import itertools
