@@ -27,7 +27,7 @@ def file_asset(path: str) -> dict:
 def asset_bytes(asset: dict, name: str = "asset") -> bytes:
     raw = base64.b64decode(asset["base64"])
     if hashlib.sha256(raw).hexdigest() != asset.get("sha256"):
-        raise CheckpointError(f"checkpoint asset {name!r} is corrupt (sha256 mismatch)")
+        raise CheckpointError(f"checkpoint asset {name} is corrupt (sha256 mismatch)")
     return raw
 
 
@@ -40,11 +40,18 @@ def tokenizer_assets(vlm_config) -> dict:
     return {TOKENIZER_ASSET: file_asset(path)}
 
 
-def checkpoint_tokenizer(config, assets: dict):
+def checkpoint_tokenizer(config, assets: dict, where: str = "the checkpoint"):
     """The prompt tokenizer of a saved run: its stored SentencePiece model, else what the config names
-    (bytes for random-init VLMs; the OpenVLA dir for checkpoints written before tokenizers were stored)."""
+    (bytes for random-init VLMs; the OpenVLA dir for checkpoints written before tokenizers were stored).
+    where: the step directory, for the error when neither has the tokenizer."""
     from geovla_jax.data import tokenizer
 
     asset = assets.get(TOKENIZER_ASSET)
-    proto = asset_bytes(asset, TOKENIZER_ASSET) if asset else None
+    proto = asset_bytes(asset, f"{where}/assets/{TOKENIZER_ASSET}") if asset else None
+    checkpoint = str(config.model.vlm.get("checkpoint", "") or "")
+    if proto is None and checkpoint.lower() not in ("", "none") and not os.path.isfile(
+            os.path.join(checkpoint, TOKENIZER_ASSET)):
+        raise CheckpointError(f"{where} stores no tokenizer (its assets have no {TOKENIZER_ASSET!r}) and its VLM's "
+                              f"directory config.model.vlm.checkpoint={checkpoint!r} has no {TOKENIZER_ASSET} "
+                              "either: the prompts cannot be tokenized as in training")
     return tokenizer.config_tokenizer(config, model_proto=proto)

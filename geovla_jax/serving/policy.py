@@ -64,14 +64,14 @@ class GeoVLAPolicy:
         from geovla_jax import checkpoints
 
         config, stats, manager, step = checkpoints.load_for_inference(checkpoint_dir, step)
-        try:
+        try:   # the small files first: a missing tokenizer fails before any tensor is read
+            if kwargs.get("tokenizer") is None:
+                kwargs["tokenizer"] = checkpoints.checkpoint_tokenizer(
+                    config, checkpoints.read_assets(manager, step), f"{manager.directory}/{step}")
             params = checkpoints.restore_params(manager, step, config)
-            assets = checkpoints.read_assets(manager, step)
         finally:
             manager.close()
         log.info("loaded step %d from %s", step, checkpoint_dir)
-        if kwargs.get("tokenizer") is None:
-            kwargs["tokenizer"] = checkpoints.checkpoint_tokenizer(config, assets)
         return cls(config, params, stats, **kwargs)
 
     # ---- acting ----

@@ -25,6 +25,11 @@ class CheckpointError(GeoVLAError, ValueError, RuntimeError):
     """A checkpoint (GeoVLA/orbax or OpenVLA/safetensors) is missing, incomplete, or does not fit the model."""
 
 
+class StorageError(GeoVLAError, OSError):
+    """The work dir or a checkpoint could not be written (a full disk, a read-only or vanished directory);
+    the message names the path and the newest checkpoint left intact."""
+
+
 class DatasetError(GeoVLAError, ValueError):
     """A dataset cannot feed the model; the message names the dataset and feature at fault."""
 

@@ -235,7 +235,8 @@ def train(config, workdir: str, stop: StopSignal | None = None, progress: bool =
     ckpt = checkpoints.Checkpointer(workdir, config)
     start, config, assets = _start_from(ckpt, config)
     ckpt.config, ckpt.assets = config, assets     # saved with every step
-    tokenizer = checkpoints.checkpoint_tokenizer(config, assets)
+    tokenizer = checkpoints.checkpoint_tokenizer(config, assets, f"{ckpt.directory}/{start}" if start else
+                                                 "the OpenVLA checkpoint")
     trainer = Trainer(config, parallel.make_mesh(config.train.mesh))
     batches, stats = (make_data(config, config.seed, start, tokenizer) if data is None else _injected(data, start))
     data_state = order_plan.data_state(config, plan=getattr(batches, "plan", None)) if data is None else None
