@@ -96,12 +96,13 @@ def newest_complete(directory, steps) -> tuple[int | None, list]:
             chosen = step
             break
         rejected.append((step, found))
+    fallback = "nothing" if chosen is None else f"step {chosen}"
     for path in interrupted_saves(directory):
         log.warning("%s is a checkpoint whose save was interrupted (a crash, a full disk or SIGKILL while "
-                    "writing): not read", path)
+                    "writing): not read; the newest complete step is %s", path, fallback)
     for step, found in rejected:
         log.warning("checkpoint step %d in %s is incomplete or damaged (%s): falling back to %s", step, directory,
-                    "; ".join(found[:3]), "nothing" if chosen is None else f"step {chosen}")
+                    "; ".join(found[:3]), fallback)
     return chosen, rejected
 
 

@@ -22,6 +22,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import re
 
 import jax
 import ml_collections
@@ -144,11 +145,10 @@ class Checkpointer:
     def _write_error(self, err) -> StorageError:
         step, self._writing = self._writing, None
         latest = self.manager.latest_step()
-        detail = (str(err).strip().splitlines() or [""])[0][:400]
         intact = f"step {latest} is the newest complete checkpoint" if latest is not None else "no step is complete"
-        return StorageError(f"checkpoint step {step} could not be written to {self.directory}: {type(err).__name__}: "
-                            f"{detail}. It is discarded and {intact}: free space or make the directory writable, "
-                            "then rerun to resume from there")
+        return StorageError(f"checkpoint step {step} could not be written to {self.directory} ({_reason(err)}). It is "
+                            f"discarded and {intact}: free space or make the directory writable, then rerun to "
+                            f"resume from there. ({type(err).__name__}: {str(err)[:300]})")
 
     def read_meta(self, step: int):
         """(config, assets) saved with `step`: what a resumed run takes from its own checkpoint."""
@@ -187,6 +187,17 @@ class Checkpointer:
             self.wait()
         finally:
             self.manager.close()
+
+
+def _reason(err) -> str:
+    """The operating system's word for a failed write ('[Errno 28] No space left on device'), which
+    tensorstore buries in a long message as os_error_code."""
+    if isinstance(err, OSError) and err.errno:
+        return f"[Errno {err.errno}] {err.strerror}"
+    code = re.search(r"os_error_code='?(\d+)", str(err))
+    if code:
+        return f"[Errno {code[1]}] {os.strerror(int(code[1]))}"
+    return (str(err).strip().splitlines() or [type(err).__name__])[0][:200]
 
 
 def _move_aside(step_dir) -> None:

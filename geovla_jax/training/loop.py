@@ -25,7 +25,7 @@ import os
 import signal
 import time
 
-from geovla_jax.shared.errors import ConfigError, NonFiniteError
+from geovla_jax.shared.errors import ConfigError, NonFiniteError, StorageError
 
 # Fields of config.model.vlm that an OpenVLA checkpoint's config.json decides.
 VLM_ARCHITECTURE = ("image_size", "dino", "siglip", "llm", "projector_hidden")
@@ -160,6 +160,37 @@ def enable_compilation_cache(workdir: str) -> str | None:
     return path
 
 
+def check_workdir(workdir: str) -> None:
+    """Fail before anything compiles when the work dir cannot be written (checkpoints, logs and metrics
+    go there): a file is written and removed."""
+    from geovla_jax.shared import files
+
+    probe = os.path.join(workdir, f".writable.{os.getpid()}")
+    try:
+        os.makedirs(workdir, exist_ok=True)
+        files.write_text(probe, "")
+        os.remove(probe)
+    except OSError as err:
+        raise StorageError(f"the work dir {workdir} is not writable ({err}); checkpoints and logs go there: "
+                           "pass a writable --workdir") from err
+
+
+_TRAINERS: dict = {}      # the compiled programs of the last (config, mesh) this process trained
+
+
+def trainer_for(config, mesh):
+    """The Trainer of (config, mesh), kept for the next run of the same config in this process (a sweep's
+    repeat, a resume after an error): tracing and loading its programs is most of a short run's cost."""
+    from geovla_jax.training.trainer import Trainer
+
+    key = (config.to_json_best_effort(sort_keys=True), mesh.axis_names, mesh.devices.shape,
+           tuple(d.id for d in mesh.devices.flat))
+    if key not in _TRAINERS:
+        _TRAINERS.clear()
+        _TRAINERS[key] = Trainer(config, mesh)
+    return _TRAINERS[key]
+
+
 def _start_from(ckpt, config):
     """(start step, config, assets): a GeoVLA checkpoint in the workdir wins (its VLM architecture and
     tokenizer; OpenVLA's weights are never read again); else the OpenVLA directory's architecture and
@@ -213,6 +244,15 @@ def _gathered_params(state, step: int):
     return multihost_utils.process_allgather(state.params, tiled=True)
 
 
+def _close_after_error(*closables) -> None:
+    """Close each, logging (not raising) what fails: the error that stopped training is the one to report."""
+    for closable in closables:
+        try:
+            closable.close()
+        except Exception:      # noqa: BLE001
+            logging.exception("while closing %s after an error", type(closable).__name__)
+
+
 def train(config, workdir: str, stop: StopSignal | None = None, progress: bool = True, data=None):
     """Train to config.train.steps (or until a stop signal); returns (state, final host-side metrics).
 
@@ -227,9 +267,9 @@ def train(config, workdir: str, stop: StopSignal | None = None, progress: bool =
     from geovla_jax.shared import parallel
     from geovla_jax.training import flops
     from geovla_jax.training.metrics import MetricsWriter
-    from geovla_jax.training.trainer import Trainer
 
     parallel.initialize_distributed()
+    check_workdir(workdir)
     if config.train.compilation_cache:
         enable_compilation_cache(workdir)
     ckpt = checkpoints.Checkpointer(workdir, config)
@@ -237,7 +277,7 @@ def train(config, workdir: str, stop: StopSignal | None = None, progress: bool =
     ckpt.config, ckpt.assets = config, assets     # saved with every step
     tokenizer = checkpoints.checkpoint_tokenizer(config, assets, f"{ckpt.directory}/{start}" if start else
                                                  "the OpenVLA checkpoint")
-    trainer = Trainer(config, parallel.make_mesh(config.train.mesh))
+    trainer = trainer_for(config, parallel.make_mesh(config.train.mesh))
     batches, stats = (make_data(config, config.seed, start, tokenizer) if data is None else _injected(data, start))
     data_state = order_plan.data_state(config, plan=getattr(batches, "plan", None)) if data is None else None
     state = _initial_state(trainer, ckpt, config, start, data_state)
@@ -295,9 +335,11 @@ def train(config, workdir: str, stop: StopSignal | None = None, progress: bool =
                 break
         check_halted()
         ckpt.save(step, state, stats, data_state, force=True)
-    finally:
-        ckpt.close()
-        bar.close()
-        writer.close()
+    except BaseException:
+        _close_after_error(ckpt, bar, writer)
+        raise
+    ckpt.close()              # waits for the last save: its failure is this run's error
+    bar.close()
+    writer.close()
     last["step"] = step
     return state, last

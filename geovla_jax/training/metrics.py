@@ -11,12 +11,13 @@ this module decides where it goes, so no two places format the same numbers. Onl
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
 
 from geovla_jax.checkpoints import config_to_json
-from geovla_jax.shared.errors import ConfigError
+from geovla_jax.shared.errors import ConfigError, StorageError
 
 log = logging.getLogger(__name__)
 
@@ -45,20 +46,33 @@ class MetricsWriter:
         if not self.enabled:
             return
         scalars = {k: float(v) for k, v in scalars.items()}
-        with open(self.path, "a") as f:
-            f.write(json.dumps(dict(scalars, step=int(step))) + "\n")
-        if self._tb is not None:
-            for k, v in scalars.items():
-                self._tb.add_scalar(k, v, step)
+        with _storage(f"append step {step}'s metrics to {self.path}"):
+            with open(self.path, "a") as f:
+                f.write(json.dumps(dict(scalars, step=int(step))) + "\n")
+            if self._tb is not None:
+                for k, v in scalars.items():
+                    self._tb.add_scalar(k, v, step)
         if self._wandb is not None:
             self._wandb.log(scalars, step=int(step))
 
     def close(self) -> None:
-        if self._tb is not None:
-            self._tb.close()
-        if self._wandb is not None:
-            self._wandb.finish()
-        self._tb = self._wandb = None
+        tb, wb, self._tb, self._wandb = self._tb, self._wandb, None, None
+        if tb is not None:
+            with _storage(f"flush the TensorBoard events in {tb.logdir}"):
+                tb.close()
+        if wb is not None:
+            wb.finish()
+
+
+@contextlib.contextmanager
+def _storage(what: str):
+    """An OSError inside becomes a StorageError saying what could not be written, and what is intact."""
+    try:
+        yield
+    except OSError as err:
+        raise StorageError(f"cannot {what} ({err}): the work dir is full or no longer writable; the newest "
+                           "complete checkpoint is intact, and a rerun resumes from it once the disk has room"
+                           ) from err
 
 
 def _start_wandb(workdir: str, config):
