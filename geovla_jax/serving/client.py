@@ -4,7 +4,8 @@ Wire format: HTTP POST `/act` whose body is an `.npz` archive of the observation
 `GeoVLAPolicy.act`; `instruction` as a numpy unicode array, optional int `seed`); the reply is an `.npz`
 with `actions` float32 [B, T, 7]. Archives are read with `allow_pickle=False`: no pickle crosses the
 wire. GET `/metadata` returns JSON (chunk, action dim, image size, checkpoint step). Errors come back
-as HTTP 400 (bad observation) / 500 with a JSON body {"error": message}. Only numpy and the standard
+with a JSON body {"error": message}: 400 (bad archive or observation), 408 (the body stalled), 411 / 413
+(no Content-Length / a body over the server's limit), 503 (too many connections), 500 (the policy failed). Only numpy and the standard
 library are needed here, so a robot computer can use this file alone.
 """
 
@@ -14,6 +15,7 @@ import io
 import json
 import urllib.error
 import urllib.request
+import zipfile
 from typing import Mapping
 
 import numpy as np
@@ -40,8 +42,14 @@ def encode_npz(arrays: Mapping) -> bytes:
     return buf.getvalue()
 
 
-def decode_npz(data: bytes) -> dict:
-    """.npz bytes -> dict of numpy arrays (no pickle); unicode arrays of rank 1 become lists of str."""
+def decode_npz(data: bytes, max_bytes: int | None = None) -> dict:
+    """.npz bytes -> dict of numpy arrays (no pickle); unicode arrays of rank 1 become lists of str.
+    max_bytes: refuse (ValueError) an archive whose arrays would unpack to more (a compressed bomb)."""
+    if max_bytes is not None:
+        with zipfile.ZipFile(io.BytesIO(data)) as archive:
+            unpacked = sum(info.file_size for info in archive.infolist())
+        if unpacked > max_bytes:
+            raise ValueError(f"its arrays unpack to {unpacked} bytes, over the limit of {max_bytes}")
     with np.load(io.BytesIO(data), allow_pickle=False) as archive:
         out = {k: archive[k] for k in archive.files}
     for k, v in out.items():

@@ -29,6 +29,8 @@ from geovla_jax.data.rlds import parse_path
 from geovla_jax.shared.errors import ObservationError
 
 OBSERVATION_KEYS = ("image", "depth", "intrinsics", "extrinsics", "ee_pos", "ee_rot")   # device_inputs' names, in act's order
+NUMERIC_KEYS = ("image", "depth", "camera_intrinsics", "camera_extrinsics", "state", "ee_pos", "ee_rot",
+                "model_state")
 
 
 def _shape(obs, key):
@@ -45,6 +47,9 @@ def validate_observation(obs: Mapping, config) -> int:
         missing.append("state (or ee_pos and ee_rot)")
     if missing:
         raise ObservationError(f"observation is missing {missing}; it has {sorted(obs)}")
+    for key in NUMERIC_KEYS:
+        if key in obs and np.asarray(obs[key]).dtype.kind not in "biuf":
+            raise ObservationError(f"observation[{key!r}] must be numeric, got dtype {np.asarray(obs[key]).dtype}")
     image = _shape(obs, "image")
     if len(image) != 4 or image[-1] != 3:
         raise ObservationError(f"observation['image'] must be [B, H, W, 3] uint8, got shape {image}")
@@ -74,6 +79,9 @@ def validate_observation(obs: Mapping, config) -> int:
             raise ObservationError(f"observation[{key!r}] has non-finite values")
     instruction = obs["instruction"]
     if not isinstance(instruction, str):
+        if np.asarray(instruction).dtype.kind not in "USO":
+            raise ObservationError(f"observation['instruction'] must be a str or B strings, got dtype "
+                                   f"{np.asarray(instruction).dtype}")
         instruction = list(np.asarray(instruction).reshape(-1))
         if len(instruction) != b:
             raise ObservationError(f"observation['instruction'] has {len(instruction)} strings for B={b} rows")
