@@ -158,6 +158,12 @@ class Checkpointer:
         out = _restore(self.manager, step, items)
         return config_from_json(out.config), (out.assets if "assets" in items else {}) or {}
 
+    def read_data(self, step: int):
+        """The data state saved with `step` (None for checkpoints without one)."""
+        if not _has_item(self.directory, step, "data"):
+            return None
+        return _restore(self.manager, step, dict(data=ocp.args.JsonRestore())).data
+
     def restore(self, abstract_state, step=None):
         """(state, stats, data_state or None) of `step` (default: latest), placed on abstract_state's shardings."""
         step = self.latest_step() if step is None else step

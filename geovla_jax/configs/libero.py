@@ -204,6 +204,8 @@ def get_config(arg: str = "paper") -> ml_collections.ConfigDict:
     data.gripper_close_is_max = True  # raw gripper: larger value = close (LIBERO/generated: +1 close, -1 open)
     data.stats_dir = ""               # statistics/index cache; "" = beside the dataset, else ~/.cache if read-only
     data.allow_order_change = False   # resume even if the checkpoint's data order (datasets, seed, shares) differs
+    data.bad_records = "fail"         # a corrupt/truncated/missing record or undecodable frame mid-run: "fail" stops
+    #                                   naming shard and record; "skip" masks its rows and counts them (data/bad_records.py)
     data.prompt_template = ("{instruction}" if tiny else   # tiny: 32 byte tokens cannot hold OpenVLA's prompt
                             "In: What action should the robot take to {instruction}?\nOut:")  # OpenVLA prompt
     data.num_parallel_calls = -1      # tf.data map parallelism (-1 = AUTOTUNE)

@@ -15,7 +15,7 @@ import os
 
 import numpy as np
 
-from geovla_jax.data import mixture, normalization
+from geovla_jax.data import bad_records, mixture, normalization
 
 log = logging.getLogger(__name__)
 STATS_FILE = "geovla_statistics.json"
@@ -115,12 +115,18 @@ def scan_dataset(source, config) -> tuple[dict, dict]:
     files = source.split.files
     lengths = [[] for _ in files]
     actions, states = [], []
-    for f, cols in source.episode_columns(roles, config.data.num_parallel_calls):
-        n = len(cols["action"])
-        lengths[f].append(n)
-        actions.append(cols["action"])
-        if len(roles) > 1:
-            states.append(np.concatenate([cols[r].reshape(n, -1) for r in roles[1:]], -1))
+    try:
+        for f, cols in source.episode_columns(roles, config.data.num_parallel_calls):
+            n = len(cols["action"])
+            lengths[f].append(n)
+            actions.append(cols["action"])
+            if len(roles) > 1:
+                states.append(np.concatenate([cols[r].reshape(n, -1) for r in roles[1:]], -1))
+    except Exception as err:    # noqa: BLE001 - tf.errors.OpError: a corrupt, cut or missing shard
+        f = _failing_file(lengths, source.split.shard_lengths)
+        raise DatasetError(f"dataset {source.name!r}: the statistics pass could not read shard {files[f]} at its "
+                           f"record {len(lengths[f])}: {bad_records._message(err)}. The pass reads every "
+                           "record, whatever config.data.bad_records says: repair or remove the shard") from err
     for f, (have, want) in enumerate(zip(lengths, source.split.shard_lengths)):
         if len(have) != want:
             raise DatasetError(f"dataset {source.name!r}: {files[f]} holds {len(have)} episodes, its "
@@ -131,6 +137,12 @@ def scan_dataset(source, config) -> tuple[dict, dict]:
                                     features=source.features)
     index = {"files": [f.rsplit("/", 1)[-1] for f in files], "episode_lengths": lengths}
     return stats, index
+
+
+def _failing_file(lengths, expected) -> int:
+    """The file a scan that read `lengths` (episodes per file, files in order) failed in: the first one
+    holding fewer episodes than its dataset_info.json says."""
+    return next((f for f, (have, want) in enumerate(zip(lengths, expected)) if len(have) < want), len(lengths) - 1)
 
 
 def load_statistics_and_index(source, config) -> tuple[dict, dict]:

@@ -104,7 +104,7 @@ def data_state(config, *, seed=None, process_count=None, plan: Plan | None = Non
 def data_state_changes(saved: dict, current: dict) -> list[str]:
     """What differs between two data states, one sentence per difference (empty = same order)."""
     changes = []
-    for key in sorted((set(saved) | set(current)) - {"datasets"}):
+    for key in sorted((set(saved) | set(current)) - {"datasets", "skipped"}):   # skipped: a record, not the order
         if saved.get(key) != current.get(key):
             changes.append(f"{key}: {saved.get(key)!r} -> {current.get(key)!r}")
     old = {d["name"]: d for d in saved.get("datasets", [])}

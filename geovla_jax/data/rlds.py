@@ -22,7 +22,7 @@ import re
 import numpy as np
 
 from geovla_jax.shared import transforms
-from geovla_jax.data import tfds_dir
+from geovla_jax.data import bad_records, tfds_dir
 from geovla_jax.data.tfds_dir import DatasetError
 
 ROLES = ("image", "depth", "intrinsics", "extrinsics", "ee_pos", "ee_rot", "action", "instruction")
@@ -93,7 +93,9 @@ class RLDSSource:
         self._raw_inputs = None
         d, f = config.data, self.features
         self.dir = tfds_dir.DatasetDir(name, d.data_dir)
-        self.split = self.dir.split(d.split)
+        skip = bad_records.policy(config) == "skip"
+        self.split = self.dir.split(d.split, allow_missing=skip)
+        self.missing_files = [f for f, path in enumerate(self.split.files) if skip and not tfds_dir.exists(path)]
         self.has_points = needs_points(config, f)
         roles = ["image", "action", "instruction"] + (list(POINT_ROLES) if self.has_points else [])
         specs = {role: f[role] for role in roles}
@@ -185,12 +187,18 @@ class RLDSSource:
             value = tf.repeat(value[None], length, axis=0)
         return value
 
-    def _episode_frames(self, record, file, index, lo, hi):
+    def _episode_frames(self, record, file, index, lo, hi, skipped=False, count=0):
         """One serialized episode -> its frames [lo, hi) (hi < 0: to the end), with T-step action chunks
-        computed over the whole episode (past the end: last action repeated, masked)."""
+        computed over the whole episode (past the end: last action repeated, masked).
+
+        skipped: `record` is the placeholder of a skipped record (data/bad_records.py); its first frame is
+        repeated `count` times, masked out (`action_mask` False) and marked `skipped`. Every per-step field
+        must have the action's number of steps, else the read fails naming the field.
+        """
         import tensorflow as tf
         import tensorflow.experimental.numpy as tnp
 
+        lo, hi = tf.where(skipped, tf.constant(0, tf.int64), lo), tf.where(skipped, tf.constant(1, tf.int64), hi)
         episode = self.parse(record)
         chunk = self.config.model.chunk
         action = tf.cast(self._get(episode, "action", None), tf.float32)
@@ -206,24 +214,58 @@ class RLDSSource:
             "dataset_index": tf.fill(tf.shape(steps), self.index),
             "frame_id": tf.strings.join([name, "__", tf.strings.as_string(index), ":", tf.strings.as_string(steps)]),
         }
+        checks = []
         for role in self.fields:
             if role == "action" or role.startswith("model_state"):
                 continue
-            frames[role] = self._get(episode, role, length)[lo:hi]
-        states = [tf.cast(self._get(episode, r, length)[lo:hi], tf.float32) for r in sorted(self.fields)
-                  if r.startswith("model_state")]
+            value = self._get(episode, role, length)
+            if self.fields[role].per_step:
+                checks.append(self._same_length(value, role, length))
+            frames[role] = value[lo:hi]
+        states = []
+        for r in sorted(self.fields):
+            if r.startswith("model_state"):
+                value = self._get(episode, r, length)
+                checks.append(self._same_length(value, r, length))
+                states.append(tf.cast(value[lo:hi], tf.float32))
         if states:
             frames["state"] = tf.concat([tf.reshape(s, [hi - lo, -1]) for s in states], axis=-1)
+        with tf.control_dependencies(checks):
+            frames = {k: tf.identity(v) for k, v in frames.items()}
+        repeats = tf.where(skipped, tf.cast(count, tf.int64), tf.constant(1, tf.int64))
+        frames = {k: tf.repeat(v, repeats, axis=0) for k, v in frames.items()}
+        n = tf.shape(frames["actions"])[0]
+        frames["skipped"] = tf.fill([n], tf.cast(skipped, tf.bool))
+        frames["frame_id"] = tf.where(frames["skipped"], tf.strings.join([name, "__", tf.strings.as_string(index),
+                                                                          ":skipped"]), frames["frame_id"])
+        frames["action_mask"] = tf.logical_and(frames["action_mask"], tf.logical_not(frames["skipped"])[:, None])
         return frames
 
-    def stream(self, order, start: int, stop: int | None = None, *, parallel=-1, counter=None):
+    def _same_length(self, value, role, length):
+        import tensorflow as tf
+
+        path = "/".join(self.fields[role].parts)
+        return tf.debugging.assert_equal(tf.shape(value, out_type=tf.int64)[0], length, message=(
+            f"the episode's {path} (role {role!r}) does not have one entry per step of its action"))
+
+    def episode_frames(self, record, file: int, index: int, lo: int, hi: int) -> dict:
+        """`_episode_frames` of one record, outside tf.data (data/bad_records.py checks records with it)."""
+        import tensorflow as tf
+
+        return self._episode_frames(record, tf.constant(file, tf.int64), tf.constant(index, tf.int64),
+                                    tf.constant(lo, tf.int64), tf.constant(hi, tf.int64))
+
+    def stream(self, order, start: int, stop: int | None = None, *, parallel=-1, counter=None, skips=None,
+               lengths=None):
         """Undecoded frames of `order` (data/order.ShareOrder) for its draws [start, stop).
 
         Follows the order's read plan: from the start of the block holding draw `start` (records
         skipped inside one file only), whole blocks, each permuted, then the draws before `start`
         dropped. counter: None, or a tf.Variable int64 [3] (a test's, to measure resume cost) that gets
         [segments, records skipped unparsed, records parsed] added as the reader pulls them
-        (read-ahead included); None adds no op to the reader.
+        (read-ahead included); None adds no op to the reader. skips: (records, frame ids, placeholder)
+        of `bad_records.Skips.of`, or None; a skipped record is not read: its frames (as many as
+        `lengths`, the episode lengths, give it) are the placeholder's, masked.
         """
         import tensorflow as tf
 
@@ -231,18 +273,24 @@ class RLDSSource:
         segments, _, perms = order.read_plan(start, stop)
         if order.block > 1 and perms is None:
             raise ValueError("a block-shuffled stream needs a stop draw")
+        rows = bad_records.placeholder_rows(segments, skips[0] if skips else set(), lengths)
+        placeholder = tf.constant(skips[2]["record"] if skips else b"")
+        files = tf.constant(self.split.files)
 
-        def records(file, record, count, lo, hi):
+        def records(file, record, count, lo, hi, skipped, frames):
             def tag(j, rec):
-                return rec, file, record + j, tf.where(j == 0, lo, 0), tf.where(j == count - 1, hi, -1)
+                return (rec, file, record + j, tf.where(j == 0, lo, 0), tf.where(j == count - 1, hi, -1),
+                        skipped > 0, frames)
 
-            pulled = self._records(file).skip(record).take(count)
+            real = tf.where(skipped > 0, tf.constant(0, tf.int64), count)
+            pulled = tf.data.TFRecordDataset(files[file], buffer_size=_READ_BUFFER).skip(record).take(real)
             if counter is not None:
                 pulled = _counted(pulled, counter, lambda _: [0, 0, 1])
-            return pulled.enumerate().map(tag)
+            stand_in = tf.data.Dataset.from_tensors(placeholder).take(count - real)
+            return pulled.concatenate(stand_in).enumerate().map(tag)
 
         # One column per field: slicing a [n, 5] table into a TFRecordDataset's skip/take crashes TF 2.22.
-        plan = tf.data.Dataset.from_tensor_slices(tuple(segments.T))
+        plan = tf.data.Dataset.from_tensor_slices(tuple(rows.T))
         if counter is not None:
             plan = _counted(plan, counter, lambda file, record, *_: [1, record, 0])
         ds = plan.flat_map(records).map(self._episode_frames, num_parallel_calls=parallel, deterministic=True)
@@ -271,15 +319,24 @@ class RLDSSource:
         return ds.map(select, num_parallel_calls=parallel, deterministic=True).as_numpy_iterator()
 
     # ---- decoding ----
-    def decode_frame(self, frame):
+    def decode_frame(self, frame, skips=None):
         """Frame with raw bytes -> the batch form's fields (batch.py) by `transforms.raw_inputs`, the
         policy's own transforms: image resized, depth in metres sampled at the PEN's grid with its pixel
         coordinates, ee rotation as a matrix; `has_points`. Rows of a dataset without depth get zero
-        depth (all points invalid) and identity cameras, so every dataset's frames stack."""
+        depth (all points invalid) and identity cameras, so every dataset's frames stack. skips: as in
+        `stream`; a skipped frame (one that does not decode) is decoded from the placeholder's bytes and
+        masked."""
         import tensorflow as tf
         import tensorflow.experimental.numpy as tnp
 
         out = {k: frame[k] for k in ("actions", "action_mask", "dataset_index", "frame_id", "instruction")}
+        out["skipped"] = frame.get("skipped", tf.constant(False))
+        if skips and skips[1]:
+            bad = tf.reduce_any(tf.equal(frame["frame_id"], tf.constant(skips[1])))
+            out["skipped"] = tf.logical_or(out["skipped"], bad)
+            out["action_mask"] = tf.logical_and(out["action_mask"], tf.logical_not(bad))
+            frame = dict(frame, **{k: tf.where(bad, skips[2][k], frame[k]) for k in DEFERRED
+                                   if k in self.fields and self.fields[k].encoded})
         if "state" in frame:
             out["state"] = frame["state"]
         image = frame["image"]

@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import logging
 import re
 
 from geovla_jax.shared.errors import DatasetError  # noqa: F401  (re-exported)
@@ -151,14 +152,20 @@ class DatasetDir:
                           for i in range(len(lengths)))
             self.splits[s["name"]] = Split(s["name"], files, lengths, int(s.get("numBytes", 0)))
 
-    def split(self, split: str) -> Split:
+    def split(self, split: str, allow_missing: bool = False) -> Split:
+        """One split; its shard files must all exist unless `allow_missing` (data.bad_records='skip':
+        then the missing ones are logged and their records skipped)."""
         if split not in self.splits:
             raise DatasetError(f"dataset {self.name!r} has no split {split!r}; it has {sorted(self.splits)}")
         s = self.splits[split]
         if s.num_episodes == 0:
             raise DatasetError(f"dataset {self.name!r} split {split!r} has no episodes")
         missing = [f for f in s.files if not exists(f)]
-        if missing:
+        if missing and allow_missing:
+            logging.getLogger(__name__).warning(
+                "dataset %r: split %r lists %d shard files that do not exist (e.g. %s): their episodes are "
+                "skipped (config.data.bad_records='skip')", self.name, split, len(missing), missing[0])
+        elif missing:
             raise DatasetError(f"dataset {self.name!r}: split {split!r} lists {len(missing)} shard files that do not "
                                f"exist, e.g. {missing[0]} (the directory has: {_listing(self.path)})")
         return s

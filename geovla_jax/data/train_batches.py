@@ -18,17 +18,23 @@ any N. This module only builds tf.data from that plan's numpy tables.
 
 from __future__ import annotations
 
+import functools
+import logging
+
 import numpy as np
 
 from geovla_jax.shared import transforms
-from geovla_jax.data import normalization, order
+from geovla_jax.data import bad_records, normalization, order
 from geovla_jax.data.order_plan import Plan, make_plan, resolve_process
 from geovla_jax.data.tokenizer import config_tokenizer
+from geovla_jax.shared.errors import DatasetError
 
-def _tf_dataset(config, plan: Plan, *, start_step: int, stop_step: int | None, read_counters=None):
+log = logging.getLogger(__name__)
+
+def _tf_dataset(config, plan: Plan, *, start_step: int, stop_step: int | None, read_counters=None, skips=None):
     """tf.data batches of steps [start_step, stop_step) (None: until the finite epochs end). Every table
     the reader follows (segments, block permutations, rows per step) is computed here in numpy: no
-    Python runs inside tf.data. read_counters: see Batches."""
+    Python runs inside tf.data. read_counters: see Batches. skips: bad_records.Skips (rows replaced)."""
     import tensorflow as tf
 
     d = config.data
@@ -46,9 +52,11 @@ def _tf_dataset(config, plan: Plan, *, start_step: int, stop_step: int | None, r
     for i in active:
         source = plan.sources[i]
         stop = None if stops[i] is None else int(stops[i])
+        skipped = skips.of(source) if skips is not None else None
         ds = source.stream(plan.orders[i], int(start[i]), stop, parallel=parallel,
-                           counter=(read_counters or {}).get(source.name))
-        streams.append(ds.map(source.decode_frame, deterministic=True,
+                           counter=(read_counters or {}).get(source.name), skips=skipped,
+                           lengths=plan.indexes[i]["episode_lengths"])
+        streams.append(ds.map(functools.partial(source.decode_frame, skips=skipped), deterministic=True,
                               num_parallel_calls=tf.data.AUTOTUNE if parallel < 0 else parallel))
     if len(streams) == 1:
         ds = streams[0]
@@ -83,6 +91,7 @@ def _finish(raw, config, stats_list, tok, with_frame_ids):
     if with_frame_ids:
         out["frame_id"] = np.asarray([f.decode() for f in raw["frame_id"]])
         out["dataset_index"] = raw["dataset_index"]
+        out["skipped"] = raw["skipped"]
     return out
 
 
@@ -96,21 +105,38 @@ class Batches:
     built from numpy tables, started exactly where the previous one ended (the order being a pure
     function of the step, a window boundary is an ordinary O(1) resume).
 
+    A read that fails is diagnosed (data/bad_records.py): under `data.bad_records='fail'` a DatasetError
+    names the shard and record; under 'skip' the pipeline is rebuilt at the same step with the faulty
+    records' rows replaced by masked placeholders, and `skips` / `skipped_rows` count them.
+
     read_counters: a test's hook to measure resume cost, {dataset name: tf.Variable int64 [3]} that the
     reader adds to as it pulls (rlds.RLDSSource.stream); None, as in training, puts no op in the reader.
+    skips: what an earlier part of the run skipped (a resumed run's checkpoint has it), or None.
+    until_step: the step the caller stops at, if known (a training run's last): the first window ends
+    there instead of laying out tables for steps nobody draws.
     """
 
     def __init__(self, config, plan: Plan, *, start_step: int, epochs, with_frame_ids: bool,
-                 window_rows: int = WINDOW_ROWS, tokenizer=None, read_counters=None):
+                 window_rows: int = WINDOW_ROWS, tokenizer=None, read_counters=None, skips=None,
+                 until_step: int | None = None):
         self.config, self.plan, self._with_ids, self._counters = config, plan, with_frame_ids, read_counters
         self._tok = tokenizer or config_tokenizer(config)
         self._window = None if epochs is not None else max(1, window_rows // plan.local_batch)
+        if self._window is not None and until_step is not None and until_step > start_step:
+            self._window = min(self._window, until_step - start_step)
+        self.policy = bad_records.policy(config)
+        self.skips = skips or bad_records.Skips()
+        self.skipped_rows = 0
+        for source in plan.sources:
+            for fault in bad_records.missing_shard_faults(source):
+                self._skip(source, fault)
         self._open(start_step)
 
     def _open(self, step: int):
         stop = None if self._window is None else step + self._window
+        any_skips = self.skips.records or self.skips.frames
         self._dataset = _tf_dataset(self.config, self.plan, start_step=step, stop_step=stop,
-                                    read_counters=self._counters)
+                                    read_counters=self._counters, skips=self.skips if any_skips else None)
         self._batches, self._step, self._stop = self._dataset.as_numpy_iterator(), step, stop
 
     def __iter__(self):
@@ -119,21 +145,61 @@ class Batches:
     def __next__(self):
         if self._step == self._stop:
             self._open(self._stop)
-        raw = next(self._batches)
+        try:
+            raw = next(self._batches)
+        except StopIteration:
+            raise
+        except Exception as err:   # noqa: BLE001 - tf.errors.OpError and what tf.data wraps
+            self._recover(err)
+            return next(self)
         self._step += 1
+        if "skipped" in raw:
+            self.skipped_rows += int(np.sum(raw["skipped"]))
         return _finish(raw, self.config, self.plan.stats, self._tok, self._with_ids)
+
+    def _recover(self, err):
+        """After a failed read of the current step: name the faults, then stop or skip them and reopen."""
+        import tensorflow as tf
+
+        if not isinstance(err, tf.errors.OpError):
+            raise err
+        faults = bad_records.find_faults(self.plan, self._step, self.skips)
+        if not faults:
+            raise DatasetError(f"reading the batch of step {self._step} failed, and no record or frame of the "
+                               f"datasets feeding it fails on its own: {bad_records._message(err)}") from err
+        if self.policy == "fail":
+            more = f" (and {len(faults) - 1} more faults in the data of this step)" if len(faults) > 1 else ""
+            raise DatasetError(f"{faults[0].describe()}{more}. With config.data.bad_records='fail' (the default) "
+                               "training stops here; set config.data.bad_records='skip' to train on with such "
+                               "records masked out and counted (data/skipped_records in metrics.jsonl)") from err
+        sources = {s.name: s for s in self.plan.sources}
+        for fault in faults:
+            self._skip(sources[fault.dataset], fault)
+        self._open(self._step)
+
+    def _skip(self, source, fault):
+        log.warning("skipping %s (config.data.bad_records='skip'): its rows are masked out", fault.describe())
+        self.skips.add(source, fault)
+
+    def skip_counts(self) -> dict:
+        """The counts metrics.jsonl gets: records and frames skipped so far, rows masked so far."""
+        return dict(self.skips.counts(), **{"data/skipped_rows": float(self.skipped_rows)})
 
 
 def make_train_iterator(config, *, seed, start_step=0, process_index=None, process_count=None, epochs=None,
-                        shuffle=True, with_frame_ids=False, tokenizer=None) -> Batches:
+                        shuffle=True, with_frame_ids=False, tokenizer=None, skipped=None,
+                        window_rows: int = WINDOW_ROWS, until_step: int | None = None) -> Batches:
     """Iterator of numpy batches: this process's global_batch // process_count rows of global steps
     start_step, start_step + 1, ...; the batch of step s is the same whatever step the iterator started at.
 
     epochs=None repeats forever (training); epochs=k with shuffle=False reads each frame of this process's
     share k times in file order, keeping the last partial batch (evaluation; start_step must be 0).
-    with_frame_ids adds `frame_id` ("<shard file>__<record>:<step>") and `dataset_index` rows, for tests
-    and debugging (strings: not for devices). tokenizer: the prompt tokenizer (default: the config's; a
-    resumed run passes the one stored in its checkpoint).
+    with_frame_ids adds `frame_id` ("<shard file>__<record>:<step>", ":skipped" for a skipped record's
+    placeholder rows), `dataset_index` and `skipped` rows, for tests and debugging (strings: not for
+    devices). tokenizer: the prompt tokenizer (default: the config's; a resumed run passes the one stored
+    in its checkpoint). skipped: the JSON list of what the run has skipped so far (`Batches.skips.to_json`,
+    saved with each checkpoint), under data.bad_records='skip'. window_rows, until_step: see Batches
+    (tests of tiny datasets pass fewer rows, so that a window does not lay out thousands of epochs).
     """
     process_index, process_count = resolve_process(process_index, process_count)
     global_batch = config.train.global_batch
@@ -158,4 +224,5 @@ def make_train_iterator(config, *, seed, start_step=0, process_index=None, proce
     plan = make_plan(config, seed=seed, process_index=process_index, process_count=process_count,
                      shuffle=shuffle, epochs=epochs)
     return Batches(config, plan, start_step=start_step, epochs=epochs, with_frame_ids=with_frame_ids,
-                   tokenizer=tokenizer)
+                   tokenizer=tokenizer, skips=bad_records.Skips.from_json(skipped, plan.sources),
+                   window_rows=window_rows, until_step=until_step)

@@ -25,7 +25,7 @@ import os
 import signal
 import time
 
-from geovla_jax.shared.errors import ConfigError, NonFiniteError, StorageError
+from geovla_jax.shared.errors import ConfigError, DatasetError, NonFiniteError, StorageError
 
 # Fields of config.model.vlm that an OpenVLA checkpoint's config.json decides.
 VLM_ARCHITECTURE = ("image_size", "dino", "siglip", "llm", "projector_hidden")
@@ -80,10 +80,12 @@ def with_vlm_architecture(config, vlm_source, where: str):
     return config
 
 
-def make_data(config, seed: int, start_step: int = 0, tokenizer=None):
-    """(iterator of this process's numpy batches from `start_step` on, statistics dict)."""
+def make_data(config, seed: int, start_step: int = 0, tokenizer=None, skipped=None):
+    """(iterator of this process's numpy batches from `start_step` on, statistics dict); skipped: what the
+    run skipped before `start_step` (data.bad_records='skip'; its checkpoint's data state has it)."""
     from geovla_jax.data import dataset_statistics, train_batches
-    return (train_batches.make_train_iterator(config, seed=seed, start_step=start_step, tokenizer=tokenizer),
+    return (train_batches.make_train_iterator(config, seed=seed, start_step=start_step, tokenizer=tokenizer,
+                                              skipped=skipped, until_step=config.train.steps),
             dataset_statistics.load_or_compute_statistics(config))
 
 
@@ -278,9 +280,21 @@ def train(config, workdir: str, stop: StopSignal | None = None, progress: bool =
     tokenizer = checkpoints.checkpoint_tokenizer(config, assets, f"{ckpt.directory}/{start}" if start else
                                                  "the OpenVLA checkpoint")
     trainer = trainer_for(config, parallel.make_mesh(config.train.mesh))
-    batches, stats = (make_data(config, config.seed, start, tokenizer) if data is None else _injected(data, start))
+    skipped = (ckpt.read_data(start) or {}).get("skipped") if start and data is None else None
+    batches, stats = (make_data(config, config.seed, start, tokenizer, skipped) if data is None
+                      else _injected(data, start))
     data_state = order_plan.data_state(config, plan=getattr(batches, "plan", None)) if data is None else None
     state = _initial_state(trainer, ckpt, config, start, data_state)
+
+    def data_now():
+        """The data state saved with a step: the order's identity, and what was skipped so far."""
+        if data_state is None or not hasattr(batches, "skips"):
+            return data_state
+        return dict(data_state, skipped=batches.skips.to_json(batches.plan.sources))
+
+    def skip_counts():
+        """data.bad_records='skip': what was skipped so far (metrics.jsonl's data/skipped_*)."""
+        return batches.skip_counts() if getattr(batches, "policy", "") == "skip" else {}
 
     main = jax.process_index() == 0
     writer = MetricsWriter(workdir, config, is_main=main)
@@ -296,7 +310,7 @@ def train(config, workdir: str, stop: StopSignal | None = None, progress: bool =
         """At a sync point: stop with a checkpoint if the device state halted on non-finite steps."""
         if metrics and float(metrics["halted"]):
             at = int(state.step)
-            ckpt.save(at, state, stats, data_state, force=True)
+            ckpt.save(at, state, stats, data_now(), force=True)
             raise NonFiniteError(
                 f"{t.max_nonfinite} consecutive steps had non-finite loss or gradients (up to step {at}; params "
                 f"were left unchanged on each). Checkpoint saved at step {at}. Check the data for NaN/inf, or "
@@ -304,7 +318,13 @@ def train(config, workdir: str, stop: StopSignal | None = None, progress: bool =
 
     try:
         while step < t.steps:
-            state, metrics = trainer.step(state, trainer.global_batch(next(batches)))
+            try:
+                batch = next(batches)
+            except DatasetError:     # data.bad_records='fail': keep the last good step, then stop
+                if step > start:
+                    ckpt.save(step, state, stats, data_now(), force=True)
+                raise
+            state, metrics = trainer.step(state, trainer.global_batch(batch))
             step += 1
             bar.update(1)
             stopping = stop is not None and stop.received
@@ -320,9 +340,9 @@ def train(config, workdir: str, stop: StopSignal | None = None, progress: bool =
                     last["mfu"] = step_flops * last["steps_per_s"] / (peak * 1e12 * jax.device_count())
                 t0, s0 = time.time(), step
                 bar.set_postfix(loss=f"{last['loss']:.4f}", rate=f"{last['steps_per_s']:.2f}/s")
-                writer.write(step, {f"train/{k}": v for k, v in last.items()})
+                writer.write(step, {**{f"train/{k}": v for k, v in last.items()}, **skip_counts()})
             if save_now:
-                ckpt.save(step, state, stats, data_state)
+                ckpt.save(step, state, stats, data_now())
             if eval_now:
                 params = _gathered_params(state, step)
                 if eval_hook is not None:   # process 0 only
@@ -334,7 +354,7 @@ def train(config, workdir: str, stop: StopSignal | None = None, progress: bool =
                 logging.warning("%s received: saving step %d and exiting", stop.received, step)
                 break
         check_halted()
-        ckpt.save(step, state, stats, data_state, force=True)
+        ckpt.save(step, state, stats, data_now(), force=True)
     except BaseException:
         _close_after_error(ckpt, bar, writer)
         raise
