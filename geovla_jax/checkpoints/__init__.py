@@ -8,6 +8,7 @@
   orbax_store     GeoVLA's own steps (orbax): train state + statistics + config + assets + data order,
                   saved together; resume; params-only restore for a policy
   assets          files stored inside a step beside the params (the tokenizer), and the tokenizer of a run
+  integrity       what a step must hold (its file list and sizes), checked before anything is read
 
 The names of orbax_store and assets are re-exported here: `checkpoints.Checkpointer(workdir, config)`.
 """

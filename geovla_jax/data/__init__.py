@@ -11,6 +11,8 @@ order_plan.data_state / check_data_state, mixture.dataset_entries, tokenizer.con
   tfds_dir            a prepared TFDS dataset directory through tf.io.gfile (local, gs://, ...)
   rlds                one dataset -> frames (feature maps, the reader of an order, per-frame decoding through
                       geovla_jax/shared/transforms.py, the policy's own transforms)
+  bad_records         corrupt data met mid-run: the record or frame at fault, and what a run skips
+                      (config.data.bad_records: 'fail' names it, 'skip' masks its rows and counts them)
   normalization       actions <-> [-1, 1] from dataset statistics (the policy un-normalises with it)
   tokenizer           instruction -> prompt ids (Llama SentencePiece or bytes)
   rlds_writer         episodes -> a TFDS dataset in the geovla RLDS format (used by sim/tools/generate.py)

@@ -4,6 +4,7 @@
   observation     the observation contract, its validation and its numeric part for the device
   inference_form  the trained params laid out for latency (bf16 weights, unrolled layers, fused projections)
   strategies      how chunks become per-step actions (open loop k, CogACT's adaptive ensemble); numpy only
-  server          HTTP server over a policy (`python -m geovla_jax.serving.server --checkpoint=DIR`)
+  server          HTTP server over a policy (`python -m geovla_jax.serving.server --checkpoint=DIR`), bounded:
+                  body size, request timeout, connections
   client          the numpy-only client a robot (or another Python environment) runs
 """
