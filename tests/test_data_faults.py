@@ -155,6 +155,23 @@ def test_depth_with_nans_is_masked_in_the_point_map_never_propagated(tmp_path):
     assert seen > 0
 
 
+def test_the_skip_list_survives_a_resume_and_the_batches_are_the_uninterrupted_ones(damaged):
+    """Skipping replaces rows, never drops them: the order stays a function of (seed, step), and a run
+    resumed with its checkpoint's list of skipped records draws what an uninterrupted one draws."""
+    data_dir, files = damaged
+    flip_byte(files[1], 1)
+    edit_record(files[0], 1, garbage_image(2))
+    it, straight = _read(data_dir, "skip")
+    saved = json.loads(json.dumps(it.skips.to_json(it.plan.sources)))     # as the checkpoint keeps it
+    resumed_it, resumed = _read(data_dir, "skip", steps=STEPS // 2, start_step=STEPS // 2, skipped=saved)
+    for a, b in zip(straight[STEPS // 2:], resumed):
+        assert list(a["frame_id"]) == list(b["frame_id"])
+        for key in ("image", "depth", "actions", "action_mask", "skipped"):
+            np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+    assert resumed_it.skip_counts()["data/skipped_records"] == 1
+    assert resumed_it.skip_counts()["data/skipped_frames"] == 1
+
+
 class _StopAfter:
     """The loop's stop protocol (a StopSignal's `received`), set after `steps` steps."""
 
@@ -168,8 +185,11 @@ class _StopAfter:
 
 
 @pytest.mark.slow
-def test_training_with_skips_counts_them_in_metrics_records_them_in_checkpoints_and_resumes_exactly(damaged, tmp_path):
-    import jax
+def test_training_with_skips_counts_them_in_metrics_records_them_in_checkpoints_and_resumes(damaged, tmp_path,
+                                                                                          caplog):
+    """The loop's side: counts in metrics.jsonl, the list in each checkpoint, and a resume that starts
+    from that list (nothing rediscovered, the counts carried on). Same train settings as
+    test_disk_faults.py, so the loop's kept Trainer serves both."""
     from tiny_slim import slim_tiny_config
 
     from geovla_jax import checkpoints
@@ -177,28 +197,24 @@ def test_training_with_skips_counts_them_in_metrics_records_them_in_checkpoints_
     data_dir, files = damaged
     flip_byte(files[1], 1)
     edit_record(files[0], 1, garbage_image(2))
-
-    def config():
-        c = slim_tiny_config()
-        c.data.source, c.data.data_dir, c.data.datasets = "rlds", data_dir, (("toy", 1.0),)
-        c.data.shuffle_buffer, c.data.bad_records = 4, "skip"
-        c.train.steps, c.train.ckpt_every, c.train.log_every = 4, 2, 1
-        return c
-
-    straight, _ = loop.train(config(), str(tmp_path / "straight"), progress=False)
-    loop.train(config(), str(tmp_path / "resumed"), stop=_StopAfter(2), progress=False)
-    ckpt = checkpoints.Checkpointer(str(tmp_path / "resumed"), config())
+    config = slim_tiny_config()
+    config.data.source, config.data.data_dir, config.data.datasets = "rlds", data_dir, (("toy", 1.0),)
+    config.data.shuffle_buffer, config.data.bad_records = 4, "skip"
+    config.train.steps, config.train.ckpt_every, config.train.log_every = 3, 1, 1
+    workdir = str(tmp_path / "run")
+    loop.train(config, workdir, stop=_StopAfter(2), progress=False)
+    ckpt = checkpoints.Checkpointer(workdir, config)
     try:
         saved = ckpt.read_data(2)["skipped"]
     finally:
         ckpt.close()
     assert [r[:2] for r in saved["records"]["toy"]] == [["toy-train.tfrecord-00001-of-00002", 1]]
     assert [f for f, _ in saved["frames"]["toy"]] == ["toy-train.tfrecord-00000-of-00002__1:2"]
-    resumed, _ = loop.train(config(), str(tmp_path / "resumed"), progress=False)
-    for a, b in zip(jax.tree.leaves(jax.device_get(straight.params)), jax.tree.leaves(jax.device_get(resumed.params))):
-        np.testing.assert_array_equal(a, b)
-    for run in ("straight", "resumed"):
-        rows = [json.loads(line) for line in open(tmp_path / run / "metrics.jsonl")]
-        assert [r["step"] for r in rows] == [1, 2, 3, 4]
-        assert rows[-1]["data/skipped_records"] == 1 and rows[-1]["data/skipped_frames"] == 1
-        assert rows[-1]["data/skipped_rows"] > 0
+    caplog.clear()
+    with caplog.at_level(logging.WARNING):
+        loop.train(config, workdir, progress=False)
+    assert "resumed from step 2" in caplog.text and "skipping" not in caplog.text    # the list came along
+    rows = [json.loads(line) for line in open(os.path.join(workdir, "metrics.jsonl"))]
+    assert [r["step"] for r in rows] == [1, 2, 3]
+    assert all(r["data/skipped_records"] == 1 and r["data/skipped_frames"] == 1 for r in rows)
+    assert rows[-1]["data/skipped_rows"] > 0

@@ -22,7 +22,9 @@ from __future__ import annotations
 
 import json
 import logging
+import socket
 import threading
+import time
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import numpy as np
@@ -73,20 +75,35 @@ class BoundedServer(ThreadingHTTPServer):
     def __init__(self, address, handler, max_connections: int):
         super().__init__(address, handler)
         self._slots = threading.BoundedSemaphore(max_connections)
+        self._refusals = threading.BoundedSemaphore(max_connections)   # connections being turned away
         self.max_connections = max_connections
 
     def process_request(self, request, client_address):
-        if not self._slots.acquire(blocking=False):
-            body = json.dumps({"error": f"server busy: {self.max_connections} connections open; retry"}).encode()
-            try:
-                request.settimeout(1.0)
-                request.sendall(b"HTTP/1.0 503 Service Unavailable\r\nContent-Type: application/json\r\n"
-                                b"Retry-After: 1\r\nContent-Length: %d\r\n\r\n%s" % (len(body), body))
-            except OSError:
-                pass
+        if self._slots.acquire(blocking=False):
+            return super().process_request(request, client_address)
+        if self._refusals.acquire(blocking=False):
+            threading.Thread(target=self._refuse, args=(request,), daemon=True).start()
+        else:                  # a flood: no reply at all
             self.shutdown_request(request)
-            return
-        super().process_request(request, client_address)
+
+    def _refuse(self, request):
+        """503, then what the client still sends is read (for up to a second) before closing: closing on
+        unread bytes would reset the connection before the client reads the 503."""
+        body = json.dumps({"error": f"server busy: {self.max_connections} connections open; retry"}).encode()
+        try:
+            request.settimeout(1.0)
+            request.sendall(b"HTTP/1.0 503 Service Unavailable\r\nContent-Type: application/json\r\n"
+                            b"Retry-After: 1\r\nConnection: close\r\nContent-Length: %d\r\n\r\n%s"
+                            % (len(body), body))
+            request.shutdown(socket.SHUT_WR)
+            deadline = time.monotonic() + 1.0
+            while time.monotonic() < deadline and request.recv(1 << 16):
+                pass
+        except OSError:
+            pass
+        finally:
+            request.close()
+            self._refusals.release()
 
     def process_request_thread(self, request, client_address):
         try:

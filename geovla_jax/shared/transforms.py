@@ -251,6 +251,11 @@ def point_map(depth, pixel_u, pixel_v, intrinsics, extrinsics, ee_pos, ee_rot=No
     return xp.where(valid[..., None], points, 0.0), valid
 
 
+# The config.data fields the jitted train step and `act` read (through model_inputs); the rest of
+# config.data is the input pipeline's. training/loop.trainer_for keys its kept programs on these.
+STEP_DATA_FIELDS = ("far_clip", "workspace_min", "workspace_max")
+
+
 def model_inputs(batch, config, xp=None) -> dict:
     """The batch form (batch.py) -> what the model reads: the geometry fields become `points`
     [B, P, P, 3] and `point_valid` [B, P, P] in the end-effector frame; every other key passes through.
@@ -263,7 +268,7 @@ def model_inputs(batch, config, xp=None) -> dict:
         from geovla_jax.shared.errors import BatchError
 
         raise BatchError(f"batch is missing {missing} (the geometry fields of batch.py); it has {sorted(batch)}")
-    d = config.data
+    d = config.data             # only STEP_DATA_FIELDS: the loop keeps compiled steps keyed on them
     points, valid = point_map(*(batch[k] for k in GEOMETRY_KEYS), frame=config.model.point_frame,
                               far_clip=d.far_clip, workspace=(d.workspace_min, d.workspace_max), xp=xp)
     out = {k: v for k, v in batch.items() if k not in GEOMETRY_KEYS}

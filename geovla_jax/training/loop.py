@@ -181,11 +181,17 @@ _TRAINERS: dict = {}      # the compiled programs of the last (config, mesh) thi
 
 
 def trainer_for(config, mesh):
-    """The Trainer of (config, mesh), kept for the next run of the same config in this process (a sweep's
-    repeat, a resume after an error): tracing and loading its programs is most of a short run's cost."""
+    """The Trainer of (config, mesh), kept for the next run of a config with the same programs in this
+    process (a sweep's repeat, a resume after an error, the tests): tracing and loading its programs is
+    most of a short run's cost. Every field is part of the key except the data pipeline's own: of
+    config.data the programs read only what `transforms.model_inputs` reads (transforms.STEP_DATA_FIELDS)."""
+    from geovla_jax.shared.transforms import STEP_DATA_FIELDS
     from geovla_jax.training.trainer import Trainer
 
-    key = (config.to_json_best_effort(sort_keys=True), mesh.axis_names, mesh.devices.shape,
+    keyed = config.copy_and_resolve_references()
+    with keyed.unlocked():
+        keyed.data = {k: keyed.data[k] for k in STEP_DATA_FIELDS}
+    key = (keyed.to_json_best_effort(sort_keys=True), mesh.axis_names, mesh.devices.shape,
            tuple(d.id for d in mesh.devices.flat))
     if key not in _TRAINERS:
         _TRAINERS.clear()
