@@ -4,8 +4,8 @@
   python train.py --config=configs/libero.py --workdir=DIR \
       --config.model.vlm.checkpoint=/path/to/openvla-7b --config.data.data_dir=/path/to/tfds
 
-Resumes from the latest checkpoint in --workdir. SIGTERM/SIGINT: save at the next step boundary
-and exit 0. Multi-host: launch one process per host (JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES,
+Resumes from the latest complete checkpoint in --workdir. SIGTERM/SIGINT: save at the next step boundary
+and exit 0. Bad data, a full or read-only disk, a damaged checkpoint: the error's message on stderr, exit 1. Multi-host: launch one process per host (JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES,
 JAX_PROCESS_ID, or SLURM), each reads its own share of the data.
 """
 
@@ -28,12 +28,17 @@ def main(argv):
         raise app.UsageError("--workdir is required")
     from geovla_jax.training import loop
 
+    from geovla_jax.shared.errors import GeoVLAError
+
     config = _CONFIG.value
     try:
         _, last = loop.train(config, _WORKDIR.value, loop.StopSignal())
     except loop.ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except GeoVLAError as e:      # bad data, a full disk, a damaged checkpoint: the message says what to do
+        print(f"error: {type(e).__name__}: {e}", file=sys.stderr)
+        return 1
     print("final:", {k: round(v, 5) if isinstance(v, float) else v for k, v in last.items()})
     return 0
 
