@@ -1,11 +1,12 @@
 """Corrupt or truncated data met mid-training (after the statistics pass), under both policies of
 config.data.bad_records: 'fail' (the default) names the dataset, shard and record; 'skip' masks their rows
-and counts them. Each case damages a copy of one real TFDS dataset the way a disk or a writer would
-(tests/corrupt_rlds.py) and reads it with the trainer's own iterator."""
+and counts them, logging the same description. Each case damages a copy of one real TFDS dataset the way
+a disk or a writer would (tests/corrupt_rlds.py) and reads it with the trainer's own iterator."""
 
 import json
 import logging
 import os
+import re
 import shutil
 
 import numpy as np
@@ -78,27 +79,35 @@ CASES = {   # damage, the record at fault, what the error says
 }
 
 
+def test_by_default_a_fault_stops_the_read_naming_dataset_shard_and_record(damaged):
+    data_dir, files = damaged
+    flip_byte(files[1], 1)
+    with pytest.raises(DatasetError, match=r"^dataset 'toy': shard toy-train.tfrecord-00001-of-00002, record 1: "
+                                           r"corrupted record at \d+\. With config.data.bad_records='fail' \(the "
+                                           r"default\) training stops here; set config.data.bad_records='skip'"):
+        _read(data_dir, "fail")
+
+
 @pytest.mark.parametrize("case", CASES)
-def test_an_unreadable_record_fails_naming_shard_and_record_or_is_skipped_and_counted(damaged, case, caplog):
+def test_an_unreadable_record_is_named_then_skipped_and_counted(damaged, case, caplog):
+    """Under 'skip' the fault is logged with the description 'fail' raises (the same diagnosis)."""
     damage, record, message = CASES[case]
     data_dir, files = damaged
     damage(files)
     shard = record.split("__")[0]
-    with pytest.raises(DatasetError, match=rf"dataset 'toy': shard {shard}, {message}.*bad_records='skip'"):
-        _read(data_dir, "fail")
     with caplog.at_level(logging.WARNING):
         it, batches = _read(data_dir, "skip")
     rows = _assert_skipped(it, batches, record + ":skipped", records=1)
-    assert f"skipping dataset 'toy': shard {shard}, record" in caplog.text
+    assert re.search(rf"skipping dataset 'toy': shard {shard}, {message}", caplog.text), caplog.text
     assert any(f.startswith(shard) and not s for f, _, s in rows) or case == "truncated-shard"
 
 
-def test_an_image_that_does_not_decode_fails_naming_the_frame_or_only_that_frame_is_skipped(damaged):
+def test_an_image_that_does_not_decode_is_named_and_only_that_frame_is_skipped(damaged, caplog):
     data_dir, files = damaged
     edit_record(files[0], 1, garbage_image(2))
-    with pytest.raises(DatasetError, match=r"shard toy-train.tfrecord-00000-of-00002, record 1, step 2: jpeg"):
-        _read(data_dir, "fail")
-    it, batches = _read(data_dir, "skip")
+    with caplog.at_level(logging.WARNING):
+        it, batches = _read(data_dir, "skip")
+    assert "shard toy-train.tfrecord-00000-of-00002, record 1, step 2: jpeg::Uncompress failed" in caplog.text
     rows = _assert_skipped(it, batches, "toy-train.tfrecord-00000-of-00002__1:2", frames=1)
     assert any(f == "toy-train.tfrecord-00000-of-00002__1:3" and m for f, m, _ in rows)   # its episode trains on
 
