@@ -25,7 +25,7 @@ import os
 import signal
 import time
 
-from geovla_jax.shared.errors import ConfigError, NonFiniteError
+from geovla_jax.shared.errors import ConfigError, DatasetError, NonFiniteError, StorageError
 
 # Fields of config.model.vlm that an OpenVLA checkpoint's config.json decides.
 VLM_ARCHITECTURE = ("image_size", "dino", "siglip", "llm", "projector_hidden")
@@ -80,10 +80,12 @@ def with_vlm_architecture(config, vlm_source, where: str):
     return config
 
 
-def make_data(config, seed: int, start_step: int = 0, tokenizer=None):
-    """(iterator of this process's numpy batches from `start_step` on, statistics dict)."""
+def make_data(config, seed: int, start_step: int = 0, tokenizer=None, skipped=None):
+    """(iterator of this process's numpy batches from `start_step` on, statistics dict); skipped: what the
+    run skipped before `start_step` (data.bad_records='skip'; its checkpoint's data state has it)."""
     from geovla_jax.data import dataset_statistics, train_batches
-    return (train_batches.make_train_iterator(config, seed=seed, start_step=start_step, tokenizer=tokenizer),
+    return (train_batches.make_train_iterator(config, seed=seed, start_step=start_step, tokenizer=tokenizer,
+                                              skipped=skipped, until_step=config.train.steps),
             dataset_statistics.load_or_compute_statistics(config))
 
 
@@ -160,6 +162,43 @@ def enable_compilation_cache(workdir: str) -> str | None:
     return path
 
 
+def check_workdir(workdir: str) -> None:
+    """Fail before anything compiles when the work dir cannot be written (checkpoints, logs and metrics
+    go there): a file is written and removed."""
+    from geovla_jax.shared import files
+
+    probe = os.path.join(workdir, f".writable.{os.getpid()}")
+    try:
+        os.makedirs(workdir, exist_ok=True)
+        files.write_text(probe, "")
+        os.remove(probe)
+    except OSError as err:
+        raise StorageError(f"the work dir {workdir} is not writable ({err}); checkpoints and logs go there: "
+                           "pass a writable --workdir") from err
+
+
+_TRAINERS: dict = {}      # the compiled programs of the last (config, mesh) this process trained
+
+
+def trainer_for(config, mesh):
+    """The Trainer of (config, mesh), kept for the next run of a config with the same programs in this
+    process (a sweep's repeat, a resume after an error, the tests): tracing and loading its programs is
+    most of a short run's cost. Every field is part of the key except the data pipeline's own: of
+    config.data the programs read only what `transforms.model_inputs` reads (transforms.STEP_DATA_FIELDS)."""
+    from geovla_jax.shared.transforms import STEP_DATA_FIELDS
+    from geovla_jax.training.trainer import Trainer
+
+    keyed = config.copy_and_resolve_references()
+    with keyed.unlocked():
+        keyed.data = {k: keyed.data[k] for k in STEP_DATA_FIELDS}
+    key = (keyed.to_json_best_effort(sort_keys=True), mesh.axis_names, mesh.devices.shape,
+           tuple(d.id for d in mesh.devices.flat))
+    if key not in _TRAINERS:
+        _TRAINERS.clear()
+        _TRAINERS[key] = Trainer(config, mesh)
+    return _TRAINERS[key]
+
+
 def _start_from(ckpt, config):
     """(the checkpoint step to resume from or None, config, assets): a GeoVLA checkpoint in the workdir wins (its VLM architecture and
     tokenizer; OpenVLA's weights are never read again); else the OpenVLA directory's architecture and
@@ -214,6 +253,15 @@ def _gathered_params(state, step: int):
     return multihost_utils.process_allgather(state.params, tiled=True)
 
 
+def _close_after_error(*closables) -> None:
+    """Close each, logging (not raising) what fails: the error that stopped training is the one to report."""
+    for closable in closables:
+        try:
+            closable.close()
+        except Exception:      # noqa: BLE001
+            logging.exception("while closing %s after an error", type(closable).__name__)
+
+
 def train(config, workdir: str, stop: StopSignal | None = None, progress: bool = True, data=None):
     """Train to config.train.steps (or until a stop signal); returns (state, final host-side metrics).
 
@@ -228,20 +276,33 @@ def train(config, workdir: str, stop: StopSignal | None = None, progress: bool =
     from geovla_jax.shared import parallel
     from geovla_jax.training import flops
     from geovla_jax.training.metrics import MetricsWriter
-    from geovla_jax.training.trainer import Trainer
 
     parallel.initialize_distributed()
+    check_workdir(workdir)
     if config.train.compilation_cache:
         enable_compilation_cache(workdir)
     ckpt = checkpoints.Checkpointer(workdir, config)
     resume_step, config, assets = _start_from(ckpt, config)
     start = resume_step or 0
     ckpt.config, ckpt.assets = config, assets     # saved with every step
-    tokenizer = checkpoints.checkpoint_tokenizer(config, assets)
-    trainer = Trainer(config, parallel.make_mesh(config.train.mesh))
-    batches, stats = (make_data(config, config.seed, start, tokenizer) if data is None else _injected(data, start))
+    tokenizer = checkpoints.checkpoint_tokenizer(config, assets, f"{ckpt.directory}/{start}" if start else
+                                                 "the OpenVLA checkpoint")
+    trainer = trainer_for(config, parallel.make_mesh(config.train.mesh))
+    skipped = (ckpt.read_data(start) or {}).get("skipped") if start and data is None else None
+    batches, stats = (make_data(config, config.seed, start, tokenizer, skipped) if data is None
+                      else _injected(data, start))
     data_state = order_plan.data_state(config, plan=getattr(batches, "plan", None)) if data is None else None
     state = _initial_state(trainer, ckpt, config, resume_step, data_state)
+
+    def data_now():
+        """The data state saved with a step: the order's identity, and what was skipped so far."""
+        if data_state is None or not hasattr(batches, "skips"):
+            return data_state
+        return dict(data_state, skipped=batches.skips.to_json(batches.plan.sources))
+
+    def skip_counts():
+        """data.bad_records='skip': what was skipped so far (metrics.jsonl's data/skipped_*)."""
+        return batches.skip_counts() if getattr(batches, "policy", "") == "skip" else {}
 
     main = jax.process_index() == 0
     writer = MetricsWriter(workdir, config, is_main=main)
@@ -257,7 +318,7 @@ def train(config, workdir: str, stop: StopSignal | None = None, progress: bool =
         """At a sync point: stop with a checkpoint if the device state halted on non-finite steps."""
         if metrics and float(metrics["halted"]):
             at = int(state.step)
-            ckpt.save(at, state, stats, data_state, force=True)
+            ckpt.save(at, state, stats, data_now(), force=True)
             raise NonFiniteError(
                 f"{t.max_nonfinite} consecutive steps had non-finite loss or gradients (up to step {at}; params "
                 f"were left unchanged on each). Checkpoint saved at step {at}. Check the data for NaN/inf, or "
@@ -265,7 +326,13 @@ def train(config, workdir: str, stop: StopSignal | None = None, progress: bool =
 
     try:
         while step < t.steps:
-            state, metrics = trainer.step(state, trainer.global_batch(next(batches)))
+            try:
+                batch = next(batches)
+            except DatasetError:     # data.bad_records='fail': keep the last good step, then stop
+                if step > start:
+                    ckpt.save(step, state, stats, data_now(), force=True)
+                raise
+            state, metrics = trainer.step(state, trainer.global_batch(batch))
             step += 1
             bar.update(1)
             stopping = stop is not None and stop.received
@@ -281,9 +348,9 @@ def train(config, workdir: str, stop: StopSignal | None = None, progress: bool =
                     last["mfu"] = step_flops * last["steps_per_s"] / (peak * 1e12 * jax.device_count())
                 t0, s0 = time.time(), step
                 bar.set_postfix(loss=f"{last['loss']:.4f}", rate=f"{last['steps_per_s']:.2f}/s")
-                writer.write(step, {f"train/{k}": v for k, v in last.items()})
+                writer.write(step, {**{f"train/{k}": v for k, v in last.items()}, **skip_counts()})
             if save_now:
-                ckpt.save(step, state, stats, data_state)
+                ckpt.save(step, state, stats, data_now())
             if eval_now:
                 params = _gathered_params(state, step)
                 if eval_hook is not None:   # process 0 only
@@ -295,10 +362,12 @@ def train(config, workdir: str, stop: StopSignal | None = None, progress: bool =
                 logging.warning("%s received: saving step %d and exiting", stop.received, step)
                 break
         check_halted()
-        ckpt.save(step, state, stats, data_state, force=True)
-    finally:
-        ckpt.close()
-        bar.close()
-        writer.close()
+        ckpt.save(step, state, stats, data_now(), force=True)
+    except BaseException:
+        _close_after_error(ckpt, bar, writer)
+        raise
+    ckpt.close()              # waits for the last save: its failure is this run's error
+    bar.close()
+    writer.close()
     last["step"] = step
     return state, last
