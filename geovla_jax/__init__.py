@@ -10,6 +10,8 @@
   checkpoints  OpenVLA weights in; GeoVLA's orbax steps out and back
   serving      the policy (inference form, jitted act), its HTTP server and numpy client, chunk strategies
   evaluation   batched closed-loop rollouts in the sim, success tables
+  libero       LIBERO itself (robosuite, its own venv): demonstrations re-rendered with depth, evaluation
+               through the policy server, and the one mapping of actions, state and frames
   training     train state, step, FLOPs, and the loop (which evaluates in training, so it sits on top)
 
 The names most users want are importable from here: GeoVLAPolicy, PolicyClient, train, evaluate.

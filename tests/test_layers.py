@@ -11,7 +11,7 @@ import pytest
 
 PACKAGE = pathlib.Path(__file__).resolve().parents[1] / "geovla_jax"
 # bottom -> top; a top-level module (the commands: demo, serve) sits above every package
-LAYERS = ("shared", "configs", "data", "models", "sim", "checkpoints", "serving", "evaluation", "training")
+LAYERS = ("shared", "configs", "data", "models", "sim", "checkpoints", "serving", "evaluation", "libero", "training")
 
 
 def layer_of(module: str) -> int:

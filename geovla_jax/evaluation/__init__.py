@@ -2,16 +2,27 @@
 
   rollout     one batch of worlds closed loop; the actions between queries as one jitted scan
   suite_eval  every (task, initial state) of a suite in scene batches; variation sweeps; the random baseline
-  reports     markdown tables, JSON, GIFs
+  reports     markdown tables, JSON, GIFs (numpy only)
 
 Any object with `act(obs) -> [B, T, 7]` is a policy; chunks become per-step actions by the execution
 strategies of serving/strategies.py.
+
+The names below load lazily, so `geovla_jax.evaluation.reports` imports without JAX: LIBERO's own
+evaluation client (geovla_jax/libero/evaluate.py) writes eval.py's tables from a venv that has only numpy.
 """
 
-from geovla_jax.evaluation.reports import comparison_table, results_table, save_gif, write_report
-from geovla_jax.evaluation.rollout import block_runner, observation, rollout
-from geovla_jax.evaluation.suite_eval import (RandomPolicy, episode_pairs, evaluate, strategy_factory,
-                                              sweep_variation)
+import importlib
 
-__all__ = ["RandomPolicy", "block_runner", "comparison_table", "episode_pairs", "evaluate", "observation",
-           "results_table", "rollout", "save_gif", "strategy_factory", "sweep_variation", "write_report"]
+_NAMES = {
+    "comparison_table": "reports", "results_table": "reports", "save_gif": "reports", "write_report": "reports",
+    "block_runner": "rollout", "observation": "rollout", "rollout": "rollout",
+    "RandomPolicy": "suite_eval", "episode_pairs": "suite_eval", "evaluate": "suite_eval",
+    "strategy_factory": "suite_eval", "sweep_variation": "suite_eval",
+}
+__all__ = sorted(_NAMES)
+
+
+def __getattr__(name):
+    if name in _NAMES:
+        return getattr(importlib.import_module(f"geovla_jax.evaluation.{_NAMES[name]}"), name)
+    raise AttributeError(f"module 'geovla_jax.evaluation' has no attribute {name!r}")
