@@ -48,3 +48,22 @@ def test_malformed_episode_error_names_episode_and_field(tmp_path):
 def test_empty_episode_stream_is_an_error(tmp_path):
     with pytest.raises(ValueError, match="no episodes"):
         _write(tmp_path, [], name="empty")
+
+
+def test_image_and_float_extras_round_trip_and_an_undeclared_one_is_named(tmp_path):
+    """A second camera (LIBERO's eye-in-hand: libero/rerender.py) as an extra image, its depth and K as
+    float extras."""
+    rng = np.random.default_rng(0)
+    episode = make_episode(0, 3)
+    obs = episode["steps"]["observation"]
+    obs["wrist_image"] = rng.integers(0, 256, (3, SIZE, SIZE, 3), dtype=np.uint8)
+    obs["wrist_depth"] = rng.uniform(0.1, 1.0, (3, SIZE, SIZE)).astype(np.float32)
+    kwargs = dict(data_dir=tmp_path, image_shape=(SIZE, SIZE, 3), depth_shape=(SIZE, SIZE), image_encoding="png",
+                  image_extras={"wrist_image": (SIZE, SIZE, 3)}, observation_extras={"wrist_depth": (SIZE, SIZE)})
+    path = rlds_writer.write_rlds_dataset([episode], name="extras", **kwargs)
+    steps = list(next(iter(tfds.as_numpy(tfds.builder_from_directory(path).as_dataset("train"))))["steps"])
+    for key in ("wrist_image", "wrist_depth"):
+        np.testing.assert_array_equal(np.stack([s["observation"][key] for s in steps]), obs[key], err_msg=key)
+    del kwargs["image_extras"]
+    with pytest.raises(rlds_writer.EpisodeFormatError, match=r"unknown fields \['wrist_image'\]"):
+        rlds_writer.write_rlds_dataset([episode], name="undeclared", **kwargs)

@@ -15,6 +15,8 @@ geovla RLDS format (one TFDS example = one episode; split 'train'):
     observation/state              float32 [8]        (ee x, y, z, roll, pitch, yaw, finger_left, finger_right);
                                                       ee rotation R = Rz(yaw) @ Ry(pitch) @ Rx(roll) (base <- ee)
     observation/<extra>            float32 [...]      optional, named by `observation_extras`
+    observation/<image extra>      uint8   [H, W, 3]  optional, named by `image_extras` (e.g. a wrist camera),
+                                                      encoded like the main image
     action                         float32 [7]        (dx, dy, dz, droll, dpitch, dyaw, gripper);
                                                       gripper +1 = close, -1 = open (LIBERO's raw RLDS sign)
     language_instruction           string
@@ -47,7 +49,8 @@ METADATA_DEFAULTS = {"task_id": 0, "init_id": 0, "suite": "", "success": True}
 
 def rlds_features(image_shape, depth_shape, *, state_dim: int = STATE_DIM, action_dim: int = ACTION_DIM,
                   image_encoding: str = "jpeg", depth_encoding: str = "bytes",
-                  observation_extras: Mapping[str, tuple] | None = None):
+                  observation_extras: Mapping[str, tuple] | None = None,
+                  image_extras: Mapping[str, tuple] | None = None):
     """The tfds FeaturesDict of the geovla RLDS format (shapes per step)."""
     import tensorflow_datasets as tfds
 
@@ -63,6 +66,10 @@ def rlds_features(image_shape, depth_shape, *, state_dim: int = STATE_DIM, actio
         if key in obs:
             raise ValueError(f"rlds_features: observation extra {key!r} clashes with a standard field")
         obs[key] = feats.Tensor(shape=tuple(shape), dtype=np.float32)
+    for key, shape in (image_extras or {}).items():
+        if key in obs:
+            raise ValueError(f"rlds_features: image extra {key!r} clashes with another field")
+        obs[key] = feats.Image(shape=tuple(shape), dtype=np.uint8, encoding_format=image_encoding)
     steps = feats.Dataset({
         "observation": feats.FeaturesDict(obs),
         "action": feats.Tensor(shape=(action_dim,), dtype=np.float32),
@@ -95,7 +102,8 @@ def _column(where: str, value, shape: tuple, dtype, length: int | None) -> np.nd
 
 
 def encode_episode(episode: Mapping, index: int, *, image_shape, depth_shape, state_dim: int = STATE_DIM,
-                   action_dim: int = ACTION_DIM, observation_extras: Mapping[str, tuple] | None = None) -> dict:
+                   action_dim: int = ACTION_DIM, observation_extras: Mapping[str, tuple] | None = None,
+                   image_extras: Mapping[str, tuple] | None = None) -> dict:
     """Validate one episode dict and fill the defaulted fields; returns the example tfds encodes."""
     where = f"episode {index}"
     if not isinstance(episode, Mapping) or "steps" not in episode:
@@ -117,13 +125,14 @@ def encode_episode(episode: Mapping, index: int, *, image_shape, depth_shape, st
         "state": ((state_dim,), np.float32),
     }
     wanted.update({k: (tuple(s), np.float32) for k, s in (observation_extras or {}).items()})
+    wanted.update({k: (tuple(s), np.uint8) for k, s in (image_extras or {}).items()})
     missing = sorted(set(wanted) - set(obs_in))
     if missing:
         raise EpisodeFormatError(f"{where}: steps/observation is missing {missing}; it has {sorted(obs_in)}")
     unknown = sorted(set(obs_in) - set(wanted))
     if unknown:
         raise EpisodeFormatError(f"{where}: steps/observation has unknown fields {unknown} "
-                                 "(declare them with observation_extras)")
+                                 "(declare them with observation_extras or image_extras)")
     obs = {k: _column(f"{where}: steps/observation/{k}", obs_in[k], s, d, length) for k, (s, d) in wanted.items()}
 
     meta = dict(METADATA_DEFAULTS)
@@ -175,6 +184,7 @@ def write_rlds_dataset(episodes: Iterable[dict], *, data_dir, name: str, version
                        image_shape, depth_shape, state_dim: int = STATE_DIM, action_dim: int = ACTION_DIM,
                        image_encoding: str = "jpeg", depth_encoding: str = "bytes",
                        observation_extras: Mapping[str, tuple] | None = None,
+                       image_extras: Mapping[str, tuple] | None = None,
                        split: str = "train", description: str | None = None) -> str:
     """Write `episodes` (streamed, one at a time) as TFDS dataset `name`; returns its directory.
 
@@ -202,7 +212,7 @@ def write_rlds_dataset(episodes: Iterable[dict], *, data_dir, name: str, version
             count[0] += 1
             yield f"{i:08d}", encode_episode(episode, i, image_shape=image_shape, depth_shape=depth_shape,
                                              state_dim=state_dim, action_dim=action_dim,
-                                             observation_extras=observation_extras)
+                                             observation_extras=observation_extras, image_extras=image_extras)
         if not count[0]:
             raise ValueError(f"write_rlds_dataset({name!r}): no episodes to write")
 
@@ -211,7 +221,7 @@ def write_rlds_dataset(episodes: Iterable[dict], *, data_dir, name: str, version
         name=name, version=version, data_dir=os.fspath(data_dir),
         features=rlds_features(image_shape, depth_shape, state_dim=state_dim, action_dim=action_dim,
                                image_encoding=image_encoding, depth_encoding=depth_encoding,
-                               observation_extras=observation_extras),
+                               observation_extras=observation_extras, image_extras=image_extras),
         split_datasets={split: examples()},
         description=description or "geovla RLDS format (see geovla_jax/data/rlds_writer.py)",
         disable_shuffling=True,
