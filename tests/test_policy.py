@@ -241,6 +241,15 @@ def test_open_loop_executes_k_actions_of_each_chunk_then_requeries():
     assert len(calls) == 3 and [b.shape for b in blocks] == [(2, 5, 7)] * 3
     np.testing.assert_array_equal(np.concatenate(blocks, 1)[0, :12, 0], executed[:, 0, 0])
     assert OpenLoop(k=40).block(lambda: chunks[0]).shape == (2, 16, 7)          # never past the chunk
+    # needs_query says beforehand which call queries (a driver of several strategies batches those)
+    calls.clear()
+    strategy, said = OpenLoop(k=5), []
+    for _ in range(12):
+        said.append(strategy.needs_query())
+        before = len(calls)
+        strategy(query)
+        assert said[-1] == (len(calls) > before)
+    assert said == [True, False, False, False, False] * 2 + [True, False]
 
 
 def test_ensemble_weights_worked_example():

@@ -29,9 +29,13 @@ class OpenLoop:
     def reset(self):
         self._chunk, self._used = None, 0
 
+    def needs_query(self) -> bool:
+        """Whether the next call queries (a driver of several strategies batches those that do)."""
+        return self._chunk is None or self._used >= min(self.k, self._chunk.shape[1])
+
     def __call__(self, query: Callable[[], np.ndarray]) -> np.ndarray:
         """query() -> chunks [B, T, 7] (called only when a new chunk is needed); returns [B, 7]."""
-        if self._chunk is None or self._used >= min(self.k, self._chunk.shape[1]):
+        if self.needs_query():
             self._chunk, self._used = np.asarray(query()), 0
         action = self._chunk[:, self._used]
         self._used += 1
@@ -69,6 +73,9 @@ class AdaptiveEnsemble:
 
     def reset(self):
         self._history = collections.deque(maxlen=self.horizon)
+
+    def needs_query(self) -> bool:
+        return True
 
     def __call__(self, query: Callable[[], np.ndarray]) -> np.ndarray:
         chunk = np.asarray(query())
