@@ -105,17 +105,25 @@ def test_a_recorded_demo_replays_to_its_states_and_becomes_rlds_the_loader_reads
     assert batch["image"].shape[0] == 4 and np.isfinite(batch["depth"]).all()
 
 
-def test_a_depth_pixel_back_projects_to_the_point_mujocos_ray_caster_reports(side, tmp_path):
+@pytest.fixture(scope="module")
+def lift_probe(side, tmp_path_factory):
+    """tests/libero_side/lift_probe.py's npz: MuJoCo's ray hits per pixel, and the goals robosuite's
+    controller set for our actions."""
+    out = tmp_path_factory.mktemp("probe") / "probe.npz"
+    side(os.path.join(HERE, "libero_side", "lift_probe.py"), str(out), "64")
+    return dict(np.load(out))
+
+
+def test_a_depth_pixel_back_projects_to_the_point_mujocos_ray_caster_reports(lift_probe):
     """Our depth, K and camera -> base, back-projected by the model's own point-map code, land on the
     points mj_ray finds along each pixel's ray (rays from MuJoCo's camera definition, not our K); the same
-    depth upside down does not, and the red cube projects onto red pixels of the upright image."""
+    depth upside down does not; the red cube's MuJoCo position projects onto the red pixels of the RGB
+    image, whose depth back-projects onto the cube."""
     import jax.numpy as jnp
 
     from geovla_jax.shared.geometry import depth_to_points, project_points
 
-    out = tmp_path / "rays.npz"
-    side(os.path.join(HERE, "libero_side", "depth_rays.py"), str(out), "64")
-    z = np.load(out)
+    z = lift_probe
     rows, cols = z["pixels"].T
     points = np.asarray(depth_to_points(z["depth"], z["camera_intrinsics"], z["camera_extrinsics"], np.zeros(3))[0])
     err = np.linalg.norm(points[rows, cols] - z["hits"], axis=-1)
@@ -124,10 +132,23 @@ def test_a_depth_pixel_back_projects_to_the_point_mujocos_ray_caster_reports(sid
                                          np.zeros(3))[0])
     assert np.median(np.linalg.norm(flipped[rows, cols] - z["hits"], axis=-1)) > 0.05
     u, v, _ = np.asarray(project_points(jnp.asarray(z["cube"][None]), z["camera_intrinsics"], z["camera_extrinsics"]))[0]
-    r, g, b = z["image"][int(round(v)), int(round(u))].astype(int)
-    assert r > g + 60 and r > b + 60, (r, g, b)            # robosuite's Lift cube is red
-    r2, g2, b2 = z["image"][::-1][int(round(v)), int(round(u))].astype(int)
-    assert not (r2 > g2 + 60 and r2 > b2 + 60)
+    rgb = z["image"].astype(int)
+    red = (rgb[..., 0] > 2 * rgb[..., 1:].max(-1)) & (rgb[..., 0] > 30)       # robosuite's Lift cube is red
+    rr, cc = np.nonzero(red)
+    assert len(rr) >= 4 and abs(rr.mean() - v) < 1.5 and abs(cc.mean() - u) < 1.5, (rr.mean(), cc.mean(), v, u)
+    assert np.linalg.norm(points[red] - z["cube"], axis=-1).max() < 0.04       # RGB and depth are one image
+
+
+def test_our_action_mapped_to_libero_s_sets_the_goal_our_action_names_in_robosuite_s_controller(lift_probe):
+    """Ours -> LIBERO's through the real OSC_POSE controller: the goal it sets is the state before plus our
+    base-frame position delta, and Euler angles plus our increments."""
+    from geovla_jax.libero import frames
+
+    z = lift_probe
+    before, ours = z["before"].astype(np.float64), z["ours"]
+    np.testing.assert_allclose(z["goal_pos"], before[:, :3] + 0.05 * ours[:, :3], atol=1e-6)
+    goal = frames.euler_xyz_to_matrix(before[:, 3:6] + 0.5 * ours[:, 3:6])
+    np.testing.assert_allclose(z["goal_rot"], goal, atol=1e-5)
 
 
 @pytest.fixture(scope="module")

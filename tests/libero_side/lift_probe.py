@@ -1,10 +1,14 @@
-"""Run in the robosuite venv (tests/test_libero_bridge.py): one observed Lift frame and, for a grid of its
-pixels, the point MuJoCo's own ray caster reports along that pixel's ray, found from MuJoCo's camera
-definition (the fovy frustum through pixel centres, camera looking along its -z with y up), not from our
-K or extrinsics. Writes an npz: our frame fields, the pixels, the hit points in the base frame, the geom
-hit, and the red cube's centre in the base frame.
+"""Run in the robosuite venv (tests/test_libero_bridge.py). Writes an npz of two probes of one Lift env:
 
-    python depth_rays.py OUT.npz [IMAGE_SIZE]
+1. One observed frame and, for a grid of its pixels, the point MuJoCo's own ray caster reports along that
+   pixel's ray, found from MuJoCo's camera definition (the fovy frustum through pixel centres, camera
+   looking along its -z with y up), not from our K or extrinsics: our frame fields, the pixels, the hit
+   points in the base frame, the geom hit, and the red cube's centre in the base frame.
+2. Random actions of ours, each mapped to LIBERO's by frames.libero_action at the observed state and
+   stepped: the state before (`before`), our action (`ours`), and the goal robosuite's OSC_POSE
+   controller then set (`goal_pos` [N, 3], `goal_rot` [N, 3, 3], base frame).
+
+    python lift_probe.py OUT.npz [IMAGE_SIZE]
 """
 
 import sys
@@ -12,6 +16,7 @@ import sys
 import mujoco
 import numpy as np
 
+from geovla_jax.libero import frames
 from geovla_jax.libero.envs import BridgeEnv, EnvSpec
 
 out, size = sys.argv[1], int(sys.argv[2]) if len(sys.argv) > 2 else 64
@@ -38,5 +43,20 @@ for r, c in zip(rows.ravel(), cols.ravel()):
     hits.append(base_rot.T @ (cam_pos + dist * direction - base_pos))
     geoms.append(int(geom_id[0]))
 cube = base_rot.T @ (np.array(d.xpos[m.body("cube_main").id]) - base_pos)
+
+rng = np.random.default_rng(0)
+before, ours, goal_pos, goal_rot = [], [], [], []
+state = env.observe(render=False)
+for _ in range(8):
+    action = np.concatenate([rng.uniform(-0.8, 0.8, 3), rng.uniform(-0.3, 0.3, 3), rng.choice([-1.0, 1.0], 1)])
+    before.append(state["state"])
+    ours.append(action)
+    env.step(frames.libero_action(action, state["ee_rot_base"], state["base_rot"]), render=False)
+    controller = env.robot.controller
+    pos, rot = frames.pose_in_base(base_pos, base_rot, controller.goal_pos, controller.goal_ori)
+    goal_pos.append(pos)
+    goal_rot.append(rot)
+    state = env.observe(render=False)
 np.savez(out, pixels=np.array(pixels), hits=np.array(hits), geoms=np.array(geoms), cube=cube,
+         before=np.array(before), ours=np.array(ours), goal_pos=np.array(goal_pos), goal_rot=np.array(goal_rot),
          **{k: frame[k] for k in ("image", "depth", "camera_intrinsics", "camera_extrinsics", "state")})
