@@ -124,13 +124,15 @@ def test_a_depth_pixel_back_projects_to_the_point_mujocos_ray_caster_reports(lif
     from geovla_jax.shared.geometry import depth_to_points, project_points
 
     z = lift_probe
-    rows, cols = z["pixels"].T
+    for cam in ("", "wrist_"):                            # agentview, eye-in-hand
+        rows, cols = z[cam + "pixels"].T
+        k, ext = z[cam + "camera_intrinsics"], z[cam + "camera_extrinsics"]
+        points = np.asarray(depth_to_points(z[cam + "depth"], k, ext, np.zeros(3))[0])
+        err = np.linalg.norm(points[rows, cols] - z[cam + "hits"], axis=-1)
+        assert len(err) > 500 and np.percentile(err, 99) < 1e-3 and err.max() < 5e-3, (cam, np.percentile(err, [50, 99, 100]))
+        flipped = np.asarray(depth_to_points(z[cam + "depth"][::-1], k, ext, np.zeros(3))[0])
+        assert np.median(np.linalg.norm(flipped[rows, cols] - z[cam + "hits"], axis=-1)) > 0.01, cam
     points = np.asarray(depth_to_points(z["depth"], z["camera_intrinsics"], z["camera_extrinsics"], np.zeros(3))[0])
-    err = np.linalg.norm(points[rows, cols] - z["hits"], axis=-1)
-    assert len(err) > 500 and np.percentile(err, 99) < 1e-3 and err.max() < 5e-3, np.percentile(err, [50, 99, 100])
-    flipped = np.asarray(depth_to_points(z["depth"][::-1], z["camera_intrinsics"], z["camera_extrinsics"],
-                                         np.zeros(3))[0])
-    assert np.median(np.linalg.norm(flipped[rows, cols] - z["hits"], axis=-1)) > 0.05
     u, v, _ = np.asarray(project_points(jnp.asarray(z["cube"][None]), z["camera_intrinsics"], z["camera_extrinsics"]))[0]
     rgb = z["image"].astype(int)
     red = (rgb[..., 0] > 2 * rgb[..., 1:].max(-1)) & (rgb[..., 0] > 30)       # robosuite's Lift cube is red

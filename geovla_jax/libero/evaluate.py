@@ -89,9 +89,10 @@ def episode_pairs(task_ids, episodes_per_task: int) -> list[tuple[int, int]]:
     return [(int(t), k % NUM_INITS) for t in task_ids for k in range(episodes_per_task)]
 
 
-def results(settings: dict, pairs, done: dict, instructions: dict, max_steps: int, calls: int, wall: float) -> dict:
+def results(settings: dict, pairs, done: dict, instructions: dict, max_steps: int, calls: int, wall: float,
+            timing: dict | None = None) -> dict:
     """eval.py's result dict (reports.results_table reads it) over the finished pairs, plus `episodes_done`
-    (what a resumed run skips)."""
+    (what a resumed run skips) and `timing` (this run's env steps, seconds in server calls)."""
     finished = [p for p in pairs if p in done]
     success = np.array([done[p]["success"] for p in finished], bool)
     tasks = []
@@ -106,7 +107,7 @@ def results(settings: dict, pairs, done: dict, instructions: dict, max_steps: in
                 success_rate=float(success.mean()) if len(success) else 0.0, max_steps=int(max_steps), tasks=tasks,
                 policy_calls=int(calls), wall_s=round(wall, 2), episode_success=success.tolist(), settings=settings,
                 episodes_done=[dict(task_id=p[0], init_id=p[1], **done[p]) for p in finished],
-                complete=len(finished) == len(pairs))
+                complete=len(finished) == len(pairs), timing=timing or {})
 
 
 def resumed(path: str, settings: dict) -> dict:
@@ -164,10 +165,14 @@ def evaluate(client, settings: dict, *, workers: int, out_dir: str, num_videos: 
         procs[-1].start()
         slots.append(Slot(here))
     bar = Progress(len(pairs), name, done=len(pairs) - len(todo))
-    calls, t0, steps, videos = 0, time.time(), 0, {}
+    calls, t0, steps, videos, server_s, finished = 0, time.time(), 0, {}, 0.0, [0]
 
     def report():
-        res = results(settings, pairs, done, instructions, max_steps, calls, time.time() - t0)
+        wall = time.time() - t0
+        timing = {"workers": len(slots), "env_steps": steps, "env_steps_per_s": round(steps / max(wall, 1e-9), 2),
+                  "server_s": round(server_s, 2), "server_share": round(server_s / max(wall, 1e-9), 3),
+                  "episodes": finished[0], "episodes_per_hour": round(3600 * finished[0] / max(wall, 1e-9), 1)}
+        res = results(settings, pairs, done, instructions, max_steps, calls, wall, timing)
         write_report(out_dir, name, res, results_table(res))
         return res
 
@@ -189,6 +194,7 @@ def evaluate(client, settings: dict, *, workers: int, out_dir: str, num_videos: 
             slot.frames.append(payload["image"])
         if success or slot.steps >= max_steps:
             done[slot.pair] = {"success": bool(success), "length": int(slot.steps)}
+            finished[0] += 1
             if slot.frames is not None:
                 videos[slot.pair] = np.stack(slot.frames)
             res = report()
@@ -212,7 +218,9 @@ def evaluate(client, settings: dict, *, workers: int, out_dir: str, num_videos: 
             chunks = {}
             if need:       # one batched call for every env that needs a chunk now
                 obs = observation([s.frame for s in need], [instructions[s.pair[0]] for s in need], len(slots))
+                tic = time.time()
                 batch = client.act(obs, seed=settings["seed"] + calls)
+                server_s += time.time() - tic
                 calls += 1
                 chunks = {id(s): batch[i:i + 1] for i, s in enumerate(need)}
             for s in ready:
