@@ -1,6 +1,6 @@
 """Closed-loop evaluation of a policy in the MJX suites (`evaluation.evaluate(policy, suite)`).
 
-  rollout     one batch of worlds closed loop; the actions between queries as one jitted scan
+  closed_loop one batch of worlds closed loop (`rollout`); the actions between queries as one jitted scan
   suite_eval  every (task, initial state) of a suite in scene batches; variation sweeps; the random baseline
   reports     markdown tables, JSON, GIFs (numpy only)
 
@@ -15,7 +15,7 @@ import importlib
 
 _NAMES = {
     "comparison_table": "reports", "results_table": "reports", "save_gif": "reports", "write_report": "reports",
-    "block_runner": "rollout", "observation": "rollout", "rollout": "rollout",
+    "block_runner": "closed_loop", "observation": "closed_loop", "rollout": "closed_loop",
     "RandomPolicy": "suite_eval", "episode_pairs": "suite_eval", "evaluate": "suite_eval",
     "strategy_factory": "suite_eval", "sweep_variation": "suite_eval",
 }

@@ -17,7 +17,7 @@ from typing import Callable
 import numpy as np
 
 from geovla_jax.evaluation.reports import save_gif
-from geovla_jax.evaluation.rollout import rollout
+from geovla_jax.evaluation.closed_loop import rollout
 from geovla_jax.serving.strategies import OpenLoop, make_strategy
 from geovla_jax.sim import suites, variations
 

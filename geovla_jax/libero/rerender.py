@@ -17,6 +17,7 @@ time) and `<staging>/summary.json` says how many were kept and dropped, and why.
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import queue
@@ -24,8 +25,6 @@ import shutil
 import subprocess
 import sys
 import threading
-
-from absl import app, flags
 
 from geovla_jax.libero.replay import load_episode
 from geovla_jax.shared.files import write_json
@@ -217,32 +216,31 @@ def rerender(demos, *, data_dir: str, name: str, libero_python: str, libero_pyth
     return summary
 
 
-_DEMOS = flags.DEFINE_list("demos", None, "LIBERO-layout HDF5 files or directories of them.")
-_DATA_DIR = flags.DEFINE_string("data_dir", None, "TFDS data dir to write the dataset into.")
-_NAME = flags.DEFINE_string("name", None, "Dataset name (e.g. libero_goal_depth).")
-_PYTHON = flags.DEFINE_string("libero_python", os.environ.get("LIBERO_PY", ""),
-                              "Python of LIBERO's venv (default $LIBERO_PY).")
-_PYTHONPATH = flags.DEFINE_string("libero_pythonpath", os.environ.get("LIBERO_PYTHONPATH", ""),
-                                  "PYTHONPATH LIBERO needs in its venv: its checkout (default $LIBERO_PYTHONPATH).")
-_SIZE = flags.DEFINE_integer("image_size", 128, "Rendered RGB and depth size (square), both cameras.")
-_WORKERS = flags.DEFINE_integer("workers", 2, "LIBERO env processes replaying in parallel.")
-_SUITE = flags.DEFINE_string("suite", "", "LIBERO suite of the files (default: each BDDL file's folder).")
-_STAGING = flags.DEFINE_string("staging", "", "Per-demo npz files (default <data_dir>/<name>.staging).")
-_ENCODING = flags.DEFINE_enum("image_encoding", "png", ["png", "jpeg"], "RLDS image encoding.")
-
-
-def main(argv):
-    del argv
-    for flag in (_DEMOS, _DATA_DIR, _NAME, _PYTHON):
-        if not flag.value:
-            raise app.UsageError(f"--{flag.name} is required")
-    summary = rerender(_DEMOS.value, data_dir=_DATA_DIR.value, name=_NAME.value, libero_python=_PYTHON.value,
-                       libero_pythonpath=_PYTHONPATH.value, image_size=_SIZE.value, workers=_WORKERS.value,
-                       suite=_SUITE.value, staging=_STAGING.value, image_encoding=_ENCODING.value)
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--demos", required=True, help="LIBERO-layout HDF5 files or directories of them, comma-separated")
+    p.add_argument("--data_dir", required=True, help="TFDS data dir to write the dataset into")
+    p.add_argument("--name", required=True, help="dataset name (e.g. libero_goal_depth)")
+    p.add_argument("--libero_python", default=os.environ.get("LIBERO_PY", ""),
+                   help="python of LIBERO's venv (default $LIBERO_PY)")
+    p.add_argument("--libero_pythonpath", default=os.environ.get("LIBERO_PYTHONPATH", ""),
+                   help="PYTHONPATH LIBERO needs in its venv: its checkout (default $LIBERO_PYTHONPATH)")
+    p.add_argument("--image_size", type=int, default=128, help="rendered RGB and depth size (square), both cameras")
+    p.add_argument("--workers", type=int, default=2, help="LIBERO env processes replaying in parallel")
+    p.add_argument("--suite", default="", help="LIBERO suite of the files (default: each BDDL file's folder)")
+    p.add_argument("--staging", default="", help="per-demo npz files (default <data_dir>/<name>.staging)")
+    p.add_argument("--image_encoding", default="png", choices=["png", "jpeg"], help="RLDS image encoding")
+    args = p.parse_args(argv)
+    if not args.libero_python:
+        p.error("--libero_python (or $LIBERO_PY) is required: the python of LIBERO's venv")
+    summary = rerender([d for d in args.demos.split(",") if d], data_dir=args.data_dir, name=args.name,
+                       libero_python=args.libero_python, libero_pythonpath=args.libero_pythonpath,
+                       image_size=args.image_size, workers=args.workers, suite=args.suite, staging=args.staging,
+                       image_encoding=args.image_encoding)
     print(summary_table(summary))
     print(f"wrote {summary['path']}" if summary["path"] else "no demonstration kept: no dataset written")
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(app.run(main))
+    sys.exit(main())
