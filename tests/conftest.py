@@ -14,16 +14,6 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 import pytest  # noqa: E402
 
 
-def pytest_collection_modifyitems(items):
-    """Files with the most slow-tier tests run first: on pytest-xdist (whole files per worker, CI's
-    `-n auto --dist loadfile`) a long file started last would end the run alone on one core."""
-    slow = {}
-    for item in items:
-        slow[item.path] = slow.get(item.path, 0) + (item.get_closest_marker("slow") is not None)
-    order = {path: rank for rank, path in enumerate(sorted(slow, key=lambda p: -slow[p]))}
-    items.sort(key=lambda item: order[item.path])     # stable: a file's own order is kept
-
-
 @pytest.fixture(scope="session")
 def tiny_config():
     from geovla_jax.configs import libero
