@@ -261,6 +261,7 @@ def main(argv=None) -> int:
     p.add_argument("--num_videos", type=int, default=0, help="episodes saved as GIF")
     p.add_argument("--out", default="libero_eval", help="output dir")
     p.add_argument("--timeout", type=float, default=600.0, help="seconds one server call may take (compiles)")
+    p.add_argument("--wait_s", type=float, default=120.0, help="seconds to wait for the server to come up")
     args = p.parse_args(argv)
     if bool(args.suite) == bool(args.robosuite_task):
         p.error("give --suite (LIBERO) or --robosuite_task")
@@ -269,12 +270,17 @@ def main(argv=None) -> int:
     settings = {k: getattr(args, k) for k in RESUME_KEYS if k != "tasks"}
     settings["tasks"] = [int(t) for t in args.tasks.split(",") if t.strip()]
     client = PolicyClient(args.server, timeout=args.timeout)
-    try:
-        meta = client.metadata()
-    except OSError as e:
-        print(f"no policy server at {args.server} ({e}); start one with "
-              f"`python -m geovla_jax.serving.server --checkpoint=DIR`", file=sys.stderr)
-        return 2
+    deadline = time.time() + args.wait_s
+    while True:            # a server started beside this command is still loading its checkpoint
+        try:
+            meta = client.metadata()
+            break
+        except OSError as e:
+            if time.time() >= deadline:
+                print(f"no policy server at {args.server} after {args.wait_s:.0f} s ({e}); start one with "
+                      f"`python -m geovla_jax.serving.server --checkpoint=DIR`", file=sys.stderr)
+                return 2
+            time.sleep(1.0)
     print(f"server: {meta}", file=sys.stderr)
     res = evaluate(client, settings, workers=args.workers, out_dir=args.out, num_videos=args.num_videos)
     print(results_table(res))
