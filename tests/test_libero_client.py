@@ -9,6 +9,7 @@ import pytest
 
 from geovla_jax.evaluation.reports import results_table
 from geovla_jax.libero import evaluate
+from geovla_jax.sim import suites
 
 
 def _settings(**kw):
@@ -16,11 +17,8 @@ def _settings(**kw):
                                                    "strategy": "open_loop"} | kw
 
 
-def test_pairs_are_eval_pys_and_results_are_its_table():
-    from geovla_jax.evaluation.suite_eval import episode_pairs
-
-    assert evaluate.episode_pairs([0, 7], 52) == episode_pairs(10, 52, [0, 7])
-    pairs = evaluate.episode_pairs([0, 7], 2)
+def test_results_are_eval_pys_table():
+    pairs = suites.episode_pairs([0, 7], 2)          # the order of eval.py's MJX suites too
     done = {(0, 0): {"success": True, "length": 40}, (0, 1): {"success": False, "length": 300},
             (7, 0): {"success": True, "length": 60}}
     res = evaluate.results(_settings(tasks=[0, 7]), pairs, done, {0: "open the drawer", 7: "turn on the stove"},

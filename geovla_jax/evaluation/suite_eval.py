@@ -50,7 +50,7 @@ def episode_pairs(num_tasks: int, episodes_per_task: int, task_ids=None) -> list
         raise ValueError(f"task ids {bad} are outside [0, {num_tasks})")
     if episodes_per_task < 1:
         raise ValueError(f"episodes_per_task must be >= 1, got {episodes_per_task}")
-    return [(t, k % suites.NUM_INITS) for t in tasks for k in range(episodes_per_task)]
+    return suites.episode_pairs(tasks, episodes_per_task)
 
 
 def evaluate(policy, suite: str, *, episodes_per_task: int = 50, task_ids=None, variation=None,

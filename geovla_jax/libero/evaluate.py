@@ -36,10 +36,8 @@ from geovla_jax.libero.envs import EnvSpec, instruction_of
 from geovla_jax.libero.progress import Progress
 from geovla_jax.serving.client import PolicyClient
 from geovla_jax.serving.strategies import make_strategy
+from geovla_jax.sim import suites
 
-STEP_BUDGETS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520, "libero_90": 400}
-SUITE_TASKS = {"libero_spatial": 10, "libero_object": 10, "libero_goal": 10, "libero_10": 10, "libero_90": 90}
-NUM_INITS = 50
 SETTLE_STEPS = 5
 SETTLE = np.array([0, 0, 0, 0, 0, 0, -1.0])
 POLICY_KEYS = ("image", "depth", "camera_intrinsics", "camera_extrinsics", "state")
@@ -67,7 +65,7 @@ def env_process(conn, image_size: int, cameras: tuple):
                     if env is not None:
                         env.close()
                     env = BridgeEnv(spec)
-                    inits = env.init_states(NUM_INITS)
+                    inits = env.init_states(suites.NUM_INITS)
                 frame = env.reset_to(inits[msg[2] % len(inits)], render=False)
                 for _ in range(SETTLE_STEPS):
                     frame, _ = env.step(SETTLE, render=False)
@@ -83,11 +81,6 @@ def env_process(conn, image_size: int, cameras: tuple):
 
 
 # ---------------------------------------------------------------- results
-
-def episode_pairs(task_ids, episodes_per_task: int) -> list[tuple[int, int]]:
-    """(task, initial state) in evaluation order: episode k of a task uses fixed state k % 50 (eval.py's)."""
-    return [(int(t), k % NUM_INITS) for t in task_ids for k in range(episodes_per_task)]
-
 
 def results(settings: dict, pairs, done: dict, instructions: dict, max_steps: int, calls: int, wall: float,
             timing: dict | None = None) -> dict:
@@ -147,9 +140,9 @@ def observation(rows: list, instructions: list, size: int) -> dict:
 def evaluate(client, settings: dict, *, workers: int, out_dir: str, num_videos: int = 0) -> dict:
     """Run every pending pair; returns the result dict (also written to out_dir after each episode)."""
     suite, rtask = settings["suite"], settings["robosuite_task"]
-    task_ids = settings["tasks"] if settings["tasks"] else list(range(SUITE_TASKS[suite] if suite else 1))
-    pairs = episode_pairs(task_ids, settings["episodes_per_task"])
-    max_steps = settings["max_steps"] or STEP_BUDGETS.get(suite, 0)
+    task_ids = settings["tasks"] if settings["tasks"] else list(range(len(suites.get_suite(suite)) if suite else 1))
+    pairs = suites.episode_pairs(task_ids, settings["episodes_per_task"])
+    max_steps = settings["max_steps"] or suites.MAX_STEPS.get(suite, 0)
     if not max_steps:
         raise ValueError("--max_steps is required for a robosuite task (LIBERO's suites have budgets)")
     name = suite or f"robosuite_{rtask}"
@@ -265,8 +258,8 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     if bool(args.suite) == bool(args.robosuite_task):
         p.error("give --suite (LIBERO) or --robosuite_task")
-    if args.suite and args.suite not in SUITE_TASKS:
-        p.error(f"--suite must be one of {sorted(SUITE_TASKS)}")
+    if args.suite and args.suite not in suites.SUITES:
+        p.error(f"--suite must be one of {sorted(suites.SUITES)}")
     settings = {k: getattr(args, k) for k in RESUME_KEYS if k != "tasks"}
     settings["tasks"] = [int(t) for t in args.tasks.split(",") if t.strip()]
     client = PolicyClient(args.server, timeout=args.timeout)

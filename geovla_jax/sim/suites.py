@@ -23,6 +23,14 @@ MAX_GOALS = 3                # KITCHEN_SCENE8 "put both moka pots on the stove" 
 MAX_STAGES = 4               # goals plus the expert's own steps (opening a closed drawer before filling it)
 
 
+def episode_pairs(task_ids, episodes_per_task: int) -> list[tuple[int, int]]:
+    """(task, initial state) pairs in evaluation order: episode k of a task uses fixed state k % NUM_INITS.
+
+    The one order of every evaluation and of the expert's demos, in MJX and in LIBERO itself (whose init
+    files hold the same 50 states per task), so results of the same pair line up across them."""
+    return [(int(t), k % NUM_INITS) for t in task_ids for k in range(episodes_per_task)]
+
+
 class TableError(ValueError):
     """The task table or its sources are missing something; the message names what."""
 

@@ -48,7 +48,7 @@ def expert_episodes(suite: str, episodes_per_task: int, *, image_size: int = 224
     """
     env = env or sim_env.make_env(suite, image_size=image_size)
     tasks = range(len(env.tasks)) if task_ids is None else task_ids
-    pairs = [(t, k % suites.NUM_INITS) for t in tasks for k in range(episodes_per_task)]
+    pairs = suites.episode_pairs(tasks, episodes_per_task)
     if not pairs:
         raise ValueError("generate: nothing to do (no tasks or episodes_per_task=0)")
     counts = {} if counts is None else counts
