@@ -16,7 +16,8 @@ WORKER = os.path.join(ROOT, "tests", "workers", "sharded_steps.py")
 
 
 def _env(devices):
-    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}",
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={devices}"  # conftest's too
+    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=flags,
                PYTHONPATH=os.pathsep.join([ROOT, os.path.join(ROOT, "tests")]))
     return env
 
