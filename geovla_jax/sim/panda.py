@@ -19,7 +19,6 @@ What differs from robosuite (on purpose, so MJX stays fast):
     collided (`arm_collision=True` lets the links touch surfaces). Classes by contype / conaffinity in
     scene.py's bits: GRIPPER (contype 0, conaffinity 3) touches OBJECT (contype 1) and SURFACE (contype 2)
     geoms but not itself.
-  - no air: robosuite's density 1.2 / viscosity 2e-5 fluid forces are left out (sub-millimetre here).
 
 Frames: names are prefixed (`prefix`, default "panda/"); `attach` adds the body tree under a worldbody at
 `base_pos` with the actuators and contact exclusions under the same <mujoco> root, so scene.py can take the
@@ -197,11 +196,21 @@ def attach(root: ET.Element, world: ET.Element, prefix: str = PREFIX, base_pos=B
     return base
 
 
-def option_attrs(timestep: float = TIMESTEP, iterations: int = 10, ls_iterations: int = 8) -> dict:
-    """<option> of the robot's models: robosuite's timestep, Euler with implicit damping, elliptic friction
-    cones with impratio 20 (robosuite's base.xml); fewer solver iterations than robosuite's 100 (Newton)."""
-    return dict(timestep=_fmt(timestep), integrator="Euler", cone="elliptic", impratio="20", gravity="0 0 -9.81",
-                iterations=str(iterations), ls_iterations=str(ls_iterations))
+AIR = dict(density="1.2", viscosity="2e-05")    # robosuite's base.xml
+
+
+def option_attrs(timestep: float = TIMESTEP, iterations: int = 10, ls_iterations: int = 8, air: bool = True) -> dict:
+    """<option> of the robot's models as robosuite's base.xml sets it: its timestep, Euler with implicit
+    damping, elliptic friction cones with impratio 20, and air (density 1.2, viscosity 2e-5), which is
+    not negligible here: MuJoCo's fluid model drags each body as its inertia-equivalent box, and
+    robosuite's placeholder inertias (0.01-0.09 kg m^2 on 0.01-0.5 kg bodies) make those boxes 1-2 m wide,
+    so the air slows the gripper's rotation by ~12% (docs/architecture.md §8). Fewer solver iterations than
+    robosuite's 100 (Newton)."""
+    attrs = dict(timestep=_fmt(timestep), integrator="Euler", cone="elliptic", impratio="20", gravity="0 0 -9.81",
+                 iterations=str(iterations), ls_iterations=str(ls_iterations))
+    if air:
+        attrs.update(AIR)
+    return attrs
 
 
 BOX_HALF = 0.02                   # the test cube: 4 cm, 0.1 kg
@@ -209,12 +218,13 @@ BOX_MASS = 0.1
 
 
 def build_test_mjcf(box: bool = False, box_pos=None, table: bool = True, prefix: str = PREFIX,
-                    timestep: float = TIMESTEP, iterations: int = 10, arm_collision: bool = False) -> str:
+                    timestep: float = TIMESTEP, iterations: int = 10, arm_collision: bool = False,
+                    air: bool = True) -> str:
     """The robot alone for tests and benches: the table top as a plane at z = 0 (a floor plane at LIBERO's
     floor height, -0.90, without it) and optionally a free 4 cm cube on the table at `box_pos` (x, y)."""
     root = ET.Element("mujoco", dict(model="panda_test"))
     ET.SubElement(root, "compiler", dict(angle="radian", autolimits="true"))
-    ET.SubElement(root, "option", option_attrs(timestep, iterations))
+    ET.SubElement(root, "option", option_attrs(timestep, iterations, air=air))
     asset = ET.SubElement(root, "asset")
     ET.SubElement(asset, "material", dict(name="table_mat", rgba="0.62 0.48 0.33 1"))   # mjx.ray needs one
     world = ET.SubElement(root, "worldbody")

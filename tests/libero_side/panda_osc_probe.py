@@ -9,7 +9,7 @@ loads, on the RethinkMount, with the PandaGripper) on its Lift task, under its o
    step), the arm's joint positions (`qpos` [T + 1, 7]), the fingers' (`fingers` [T + 1, 2]) and the torques
    the controller applied in the step's last substep (`torques` [T, 7]).
 
-    python panda_osc_probe.py IN.npz OUT.npz
+    python panda_osc_probe.py IN.npz OUT.npz [--no_fluid]
 
 numpy and robosuite only (no jax in this venv).
 """
@@ -27,6 +27,8 @@ robot = env.robots[0]
 robot.init_qpos = np.asarray(inp["start"], np.float64)
 env.reset()          # soft reset (a hard one rebuilds the robots): zero velocities, controller built at init_qpos
 m, d = env.sim.model, env.sim.data
+if "--no_fluid" in sys.argv:                 # robosuite's air off (density 1.2, viscosity 2e-5)
+    m.opt.density, m.opt.viscosity = 0.0, 0.0
 site = m.site_name2id(robot.controller.eef_name)
 base = m.body_name2id(robot.robot_model.root_body)
 
