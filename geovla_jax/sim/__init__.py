@@ -7,6 +7,8 @@ Run-time modules (what evaluation, training and serving import):
   fixtures.py       tables, cabinets (3 drawers), stove (knob), microwave (door), rack, caddy, shelf
   layout.py         a scene's model spec and its TaskTables (placements, slots, goal rows in expert order)
   scene.py          MJCF builder: one model per LIBERO scene
+  panda.py          LIBERO's robot (robosuite's Panda, gripper, mount) as primitives; not yet in the scenes
+  osc.py            robosuite's OSC_POSE controller and finger ramp over mjx.Data (control_step)
   camera.py         RGB-D: the tiled culled ray caster (render_batch; render_mjx_ray the reference)
   env.py            batched pure-functional env: make_env(suite).reset / step / observe / success
   initial_state.py  the sampler of LIBERO-style initial states (env's reset): table regions, attachments
