@@ -82,15 +82,15 @@ def test_non_finite_steps_are_skipped_counted_and_then_stop_training(tmp_path):
 def test_consecutive_non_finite_steps_stop_training_with_a_checkpoint_and_a_clear_error(tmp_path):
     from geovla_jax.training import loop
     from geovla_jax.data.synthetic import synthetic_batches, synthetic_statistics
-    config = slim_tiny_config()
-    config.train.max_nonfinite = 2
-    config.train.steps = 50
+    config = slim_tiny_config()          # max_nonfinite as configured (10): it is baked into the shared step
+    config.train.steps, config.train.ckpt_every = 50, 1000      # the checkpoint is the halt's own
+    limit = config.train.max_nonfinite
     # NaN targets (the point map masks NaN geometry itself): the loss and gradients become NaN
     poisoned = (dict(b, actions=np.full_like(b["actions"], np.nan))
                 for b in synthetic_batches(config, config.train.global_batch))
-    with pytest.raises(loop.NonFiniteError, match="2 consecutive steps"):
+    with pytest.raises(loop.NonFiniteError, match=f"{limit} consecutive steps"):
         loop.train(config, str(tmp_path), data=(poisoned, synthetic_statistics(config)), progress=False)
-    assert _steps_saved(tmp_path) == [2]
+    assert _steps_saved(tmp_path) == [limit]
 
 
 @pytest.mark.slow

@@ -9,15 +9,14 @@ import sys
 import jax
 import numpy as np
 import pytest
-from tiny_slim import slim_tiny_config
+from tiny_slim import fake_devices_cheap_compile, slim_tiny_config
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 WORKER = os.path.join(ROOT, "tests", "workers", "sharded_steps.py")
 
 
 def _env(devices):
-    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={devices}"  # conftest's too
-    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=flags,
+    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=fake_devices_cheap_compile(devices),
                PYTHONPATH=os.pathsep.join([ROOT, os.path.join(ROOT, "tests")]))
     return env
 
@@ -50,12 +49,10 @@ def _assert_same(a, b, atol=1e-5):
 
 @pytest.fixture(scope="module")
 def one_process_runs(tmp_path_factory):
-    """Single-process runs on 8 devices (2 data x 4 fsdp), 1 device and 4 devices (1 x 4).
-
-    Three processes at once: each compile is mostly one thread, so they share the 2 cores.
-    """
+    """Single-process runs on 8 devices (2 data x 4 fsdp) and on 1 device, side by side (each compile is
+    mostly one thread)."""
     out = tmp_path_factory.mktemp("one_process")
-    runs = {"fsdp8": "8:2,4", "single": "1:1,1", "fsdp4": "4:1,4"}
+    runs = {"fsdp8": "8:2,4", "single": "1:1,1"}
     procs = []
     for name, run in runs.items():
         (out / name).mkdir()
@@ -84,7 +81,7 @@ def test_parameters_of_at_least_4_mib_are_sharded_and_small_ones_replicated(one_
 
 
 @pytest.mark.slow
-def test_two_processes_of_two_devices_match_one_process_of_four(one_process_runs, tmp_path):
+def test_two_processes_of_two_devices_match_one_device(one_process_runs, tmp_path):
     """Process 1 starts 35 s late: past the CPU collectives' 30 s patience, so the Trainer's
     compile-then-barrier is what keeps the first all-gather from failing (as it did in CI)."""
     with socket.socket() as s:
@@ -94,7 +91,7 @@ def test_two_processes_of_two_devices_match_one_process_of_four(one_process_runs
              for i in range(2)]
     _wait(*procs)
     multi, meta = _load(str(tmp_path / "run0"))
-    single, _ = _load(str(one_process_runs / "fsdp4" / "run0"))
+    single, _ = _load(str(one_process_runs / "single" / "run0"))
     assert meta["devices"] == 4
     _assert_same(multi, single)
 

@@ -23,3 +23,13 @@ def slim_tiny_config():
 def cli_flags() -> list[str]:
     """The same overrides as train.py flags."""
     return [f"--config.{k}={v}" for k, v in OVERRIDES.items()]
+
+
+def fake_devices_cheap_compile(devices: int) -> str:
+    """XLA_FLAGS for a subprocess on `devices` fake CPU devices whose programs no other test compiles and
+    which runs a few steps: conftest's flags, XLA's cheapest backend settings (about 3x faster to compile
+    here, slower to run; every run such a test compares uses them) and the device count."""
+    import os
+
+    cheap = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+    return f"{os.environ.get('XLA_FLAGS', '')} {cheap} --xla_force_host_platform_device_count={devices}"

@@ -37,7 +37,7 @@ def main():
     from geovla_jax.training.trainer import Trainer
     from tiny_slim import slim_tiny_config   # tests/ is on PYTHONPATH (the launching test sets it)
 
-    config = slim_tiny_config()                  # these steps compile five times across processes
+    config = slim_tiny_config()                  # these steps compile four times across processes
     config.model.vlm.llm.vocab_size = 16384      # embedding = 16384 x 64 x 4 B = 4 MiB: sharded by the rule
     config.train.global_batch = 8
     rows = config.train.global_batch // jax.process_count()
