@@ -10,13 +10,6 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(tempfile.gettempdir(), "geovla_jax_xla_cache"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
-# XLA:CPU's fusion emitters (on by default in jax 0.10) make compiles about 2x slower here (the slim train
-# step 40 s -> 18 s, an MJX scene's step 61 s -> 34 s) and run no faster; compiles dominate test time. XLA
-# flags are part of the cache key, so every process of the session has the same ones (subprocesses that add
-# fake devices append to this, see tests/test_training.py).
-FAST_COMPILE = "--xla_cpu_use_fusion_emitters=false"
-if FAST_COMPILE not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {FAST_COMPILE}".strip()
 
 import pytest  # noqa: E402
 

@@ -153,8 +153,9 @@ def test_a_wrong_shape_names_the_array(call, name):
 LIBERO_SIDE = ("frames", "envs", "demos", "replay", "record", "evaluate", "progress")
 THIRD_PARTY_ALLOWED = {"numpy", "h5py", "robosuite", "libero", "mujoco"}
 OURS_ALLOWED = {"geovla_jax.serving.client", "geovla_jax.serving.strategies", "geovla_jax.evaluation.reports",
-                "geovla_jax.shared.files"} | {f"geovla_jax.libero.{m}" for m in LIBERO_SIDE}
-PARENTS = ("geovla_jax", "geovla_jax.libero", "geovla_jax.serving", "geovla_jax.evaluation", "geovla_jax.shared")
+                "geovla_jax.shared.files", "geovla_jax.sim.suites"} | {f"geovla_jax.libero.{m}" for m in LIBERO_SIDE}
+PARENTS = ("geovla_jax", "geovla_jax.libero", "geovla_jax.serving", "geovla_jax.evaluation", "geovla_jax.shared",
+           "geovla_jax.sim")
 
 
 def test_libero_side_modules_import_only_numpy_the_stdlib_robosuite_and_numpy_only_modules():

@@ -27,7 +27,7 @@ def cli_flags() -> list[str]:
 
 def fake_devices_cheap_compile(devices: int) -> str:
     """XLA_FLAGS for a subprocess on `devices` fake CPU devices whose programs no other test compiles and
-    which runs a few steps: conftest's flags, XLA's cheapest backend settings (about 3x faster to compile
+    which runs a few steps: the environment's flags, XLA's cheapest backend settings (about 3x faster to compile
     here, slower to run; every run such a test compares uses them) and the device count."""
     import os
 
