@@ -15,14 +15,10 @@ import threading
 
 import numpy as np
 import pytest
+from robosuite_side import SIDE_PYTHON, needs_robosuite
 
-SIDE_PYTHON = os.environ.get("GEOVLA_ROBOSUITE_PYTHON", "")
-REQUIRED = os.environ.get("GEOVLA_REQUIRE_ROBOSUITE") == "1"
 HERE = os.path.dirname(os.path.abspath(__file__))
-pytestmark = pytest.mark.skipif(
-    not REQUIRED and not (SIDE_PYTHON and os.path.exists(SIDE_PYTHON)),
-    reason="needs robosuite 1.4.0 + MuJoCo 2.3.7 in a side venv: set GEOVLA_ROBOSUITE_PYTHON to its python "
-           "(`bash .ci/robosuite_venv.sh DIR` makes one; .ci/run does)")
+pytestmark = needs_robosuite
 SIZE = 32
 
 

@@ -13,14 +13,9 @@ import subprocess
 
 import numpy as np
 import pytest
+from robosuite_side import SIDE_PYTHON, needs_robosuite
 
-SIDE_PYTHON = os.environ.get("GEOVLA_ROBOSUITE_PYTHON", "")
-REQUIRED = os.environ.get("GEOVLA_REQUIRE_ROBOSUITE") == "1"
 HERE = os.path.dirname(os.path.abspath(__file__))
-needs_robosuite = pytest.mark.skipif(
-    not REQUIRED and not (SIDE_PYTHON and os.path.exists(SIDE_PYTHON)),
-    reason="needs robosuite 1.4.0 + MuJoCo 2.3.7 in a side venv: set GEOVLA_ROBOSUITE_PYTHON to its python "
-           "(`bash .ci/robosuite_venv.sh DIR` makes one; .ci/run does)")
 # measured (2026-12-18): 0.56 mm and 0.15 degrees at worst over the 120 steps; FK agrees to 1e-15 m
 PARITY_MM, PARITY_DEG = 2.0, 0.5
 
