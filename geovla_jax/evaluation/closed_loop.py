@@ -11,6 +11,7 @@ import jax
 import numpy as np
 
 from geovla_jax.serving.strategies import OpenLoop, action_block
+from geovla_jax.shared import compiling
 from geovla_jax.sim import per_scene
 
 
@@ -52,7 +53,7 @@ def block_runner(core, record: int = 0):
                                                            jnp.swapaxes(actions, 0, 1))
         return state, success, length, frames
 
-    return jax.jit(run)
+    return compiling.jit(run)
 
 
 def rollout(env, policy, task_ids, init_ids, *, strategy=None, max_steps: int | None = None, variation=None,

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from geovla_jax.shared import transforms
+from geovla_jax.shared import compiling, transforms
 from geovla_jax.data import normalization
 from geovla_jax.serving.observation import OBSERVATION_KEYS, device_inputs, instructions, validate_observation
 from geovla_jax.serving import inference_form
@@ -55,7 +55,7 @@ class GeoVLAPolicy:
         self.model = GeoVLA(self.model_config.model)
         self.seed = seed
         self._calls = 0
-        self._act = jax.jit(self._act_device)
+        self._act = compiling.jit(self._act_device)
 
     # ---- loading ----
     @classmethod

@@ -6,4 +6,5 @@
   geometry    camera helpers and the full-resolution point map
   parallel    the device mesh, the FSDP partition rule, activation constraints, multi-host start-up
   files       atomic writes (JSON, text, any writer), local or through tf.io.gfile
+  compiling   jax.jit with the CPU compiler options every program uses (no fusion emitters)
 """

@@ -14,6 +14,12 @@ to <= 5 cm and <= 0.5 rad, added to the current joint positions as position-actu
 end-effector is within `GRASP_RADIUS` of a grasp point (a slot object's, a drawer / door handle, the
 knob's lever tip) that grasp constraint switches on (see scene.py); gripper <= 0 opens and releases.
 Where each world's things start at reset is sampled by initial_state.py.
+
+`robot="panda"` swaps the hand for LIBERO's Panda (scene.py): the same action [7] in our convention is
+turned into LIBERO's OSC_POSE action (action_frames.py) and run by osc.py for 25 x 2 ms substeps; slot
+objects are held by finger friction, handles still by a connect when the gripper closes near one; the
+state [8] is the grip site's pose in the robot's base frame (its link0), camera extrinsics are
+camera -> base, and the camera is LIBERO's agentview of the scene's problem type (arenas.py).
 """
 
 from __future__ import annotations
@@ -28,7 +34,9 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from geovla_jax.sim import camera, fixtures, initial_state, layout, predicates, scene, suites, variations
+from geovla_jax.shared import compiling
+from geovla_jax.sim import (action_frames, arenas, camera, fixtures, initial_state, layout, osc, panda, predicates,
+                            scene, suites, variations)
 
 SUBSTEPS = 5                                   # 5 x 10 ms = one 20 Hz control step
 ACTION_SCALE = np.array([0.05, 0.05, 0.05, 0.5, 0.5, 0.5], np.float32)
@@ -42,6 +50,8 @@ LIT = np.array([0.95, 0.35, 0.08, 1.0], np.float32)   # a burner whose knob is o
 # LIBERO's agentview camera relative to its table top: eye 0.66 m in front, 0.71 m up, pitched 39 degrees
 # down (so it looks at the table 0.22 m behind the centre), 45 degree vertical field of view.
 AGENTVIEW = dict(eye=(0.66, 0.0, 0.71), target=(-0.22, 0.0, 0.0), fovy_deg=45.0)
+PANDA_INIT_NOISE = 0.02                        # rad, uniform per arm joint at reset (LIBERO's init states differ
+                                               # from init_qpos by ~2 cm at the grip site)
 CORES_KEPT = 4                                 # compiled scenes alive at once (see get_core)
 _INERT = fixtures.Articulation("slide", (0, 0, 0), (1, 0, 0), (0, 0), (), (0, 0, 0), 0.0, 0.0, (0, 0))
 
@@ -87,6 +97,7 @@ class EnvState:
     task_id: jax.Array        # [N] int32 (index in the suite)
     init_id: jax.Array        # [N] int32
     scene: str = flax.struct.field(pytree_node=False, default="")
+    controller: osc.OscState | None = None   # the Panda's OSC state [N, ...] (None with the hand)
 
 
 def _quat_yaw(yaw):
@@ -112,6 +123,17 @@ class Core:
     index: scene.SceneIndex
     cam: camera.CameraSpec
     substeps: int
+
+    @property
+    def is_panda(self) -> bool:
+        return self.spec.robot == "panda"
+
+    @functools.cached_property
+    def base_from_scene(self) -> np.ndarray:
+        """[4, 4] scene frame -> the observations' base frame (the Panda's link0; identity for the hand)."""
+        out = np.eye(4, dtype=np.float32)
+        out[:3, 3] = -np.asarray(self.spec.base_pos, np.float32)
+        return out
 
     @functools.cached_property
     def resizable(self) -> np.ndarray:
@@ -173,9 +195,15 @@ class Core:
         mocap_pos = mocap_pos.at[idx.stand_mocap].set(stand_pos)
 
         qpos = jnp.asarray(m.qpos0, jnp.float32)
-        hand = jnp.asarray(HOME) + jax.random.uniform(k_hand, (3,), minval=-0.02, maxval=0.02)
-        qpos = qpos.at[idx.arm_qpos].set(jnp.concatenate([hand, jnp.zeros(3)]))
-        qpos = qpos.at[idx.finger_qpos].set(scene.FINGER_OPEN)
+        if self.is_panda:
+            rob = idx.robot
+            noise = jax.random.uniform(k_hand, (7,), minval=-PANDA_INIT_NOISE, maxval=PANDA_INIT_NOISE)
+            qpos = qpos.at[rob.arm_qpos].set(jnp.asarray(panda.INIT_QPOS, jnp.float32) + noise)
+            qpos = qpos.at[rob.finger_qpos].set(jnp.asarray(panda.FINGER_INIT, jnp.float32))
+        else:
+            hand = jnp.asarray(HOME) + jax.random.uniform(k_hand, (3,), minval=-0.02, maxval=0.02)
+            qpos = qpos.at[idx.arm_qpos].set(jnp.concatenate([hand, jnp.zeros(3)]))
+            qpos = qpos.at[idx.finger_qpos].set(scene.FINGER_OPEN)
         for k in range(F):
             o = tables.slot_obj[k]
             park = jnp.array([2.0 + 0.3 * k, 0.0, 1e-3])
@@ -192,23 +220,27 @@ class Core:
             body_ipos=tables.slot_ipos, body_pos=shown[:X], body_quat=quat[:X],
             eq_data=jnp.asarray(m.eq_data, jnp.float32))
         mw = self.world_model(fields)
-        ctrl = jnp.concatenate([qpos[idx.arm_qpos], jnp.full(2, scene.FINGER_OPEN)])
+        if self.is_panda:
+            ctrl = jnp.zeros(m.nu, jnp.float32)
+        else:
+            ctrl = jnp.concatenate([qpos[idx.arm_qpos], jnp.full(2, scene.FINGER_OPEN)])
         data = data0.replace(qpos=qpos, ctrl=ctrl, mocap_pos=mocap_pos, mocap_quat=mocap_quat)
         data = mjx.kinematics(mw, data)   # poses for observe/success; the first step runs the rest
         tops = jnp.where(static, pos[:, 2] + tables.ent_height, 0.0)
         goal_place = initial_state.table_places(tables, pos, yaw, static, X)
         task = tables.replace(clear_z=jnp.max(tops), goal_place=goal_place)
-        return data, fields, self.cam.extrinsics(tables.cam_yaw), task
+        ctl = osc.init_state(mw, data, idx.robot) if self.is_panda else None
+        return data, fields, self.cam.extrinsics(tables.cam_yaw), task, ctl
 
     @functools.cached_property
     def reset_fn(self):
         def reset(keys, tables, task_ids, init_ids):
             data0 = mjx.make_data(self.mx)        # world-independent: made once, not per world
-            data, fields, cam, task = jax.vmap(self._reset_world, in_axes=(0, 0, None))(keys, tables, data0)
+            data, fields, cam, task, ctl = jax.vmap(self._reset_world, in_axes=(0, 0, None))(keys, tables, data0)
             return EnvState(data=data, model=fields, cam_to_base=cam, task=task,
                             steps=jnp.zeros(keys.shape[0], jnp.int32), task_id=task_ids, init_id=init_ids,
-                            scene=self.spec.name)
-        return jax.jit(reset)
+                            scene=self.spec.name, controller=ctl)
+        return compiling.jit(reset)
 
     # ---- step ----
     def grasp_points(self, data, task):
@@ -220,6 +252,33 @@ class Core:
         handles = data.xpos[ab] + jnp.einsum("kij,kj->ki", data.xmat[ab], jnp.asarray(self.arts.handle))
         live = jnp.concatenate([task.slot_obj >= 0, jnp.ones(len(ab), bool)])
         return jnp.concatenate([slots, handles], 0), live
+
+    def grip_site(self, data):
+        """The grasping point's world position [3] and rotation [3, 3]: the hand's origin (its joints'
+        frame) or the Panda's grip site."""
+        if self.is_panda:
+            return osc.site_pose(data, self.index.robot)
+        return data.xpos[self.index.hand_body], data.xmat[self.index.hand_body]
+
+    def _step_panda(self, data, fields, task, ctl, action):
+        """One control step of the Panda: a handle grasp switched on or off, then OSC_POSE's substeps."""
+        idx = self.index
+        a = jnp.clip(action, -1.0, 1.0)
+        site_pos, site_rot = self.grip_site(data)
+        close = a[6] > 0
+        if len(idx.art_eq):
+            ab = idx.art_body
+            handles = data.xpos[ab] + jnp.einsum("kij,kj->ki", data.xmat[ab], jnp.asarray(self.arts.handle))
+            dist = jnp.linalg.norm(handles - site_pos, axis=-1)
+            active = data.eq_active[idx.art_eq]
+            nearest = jnp.argmin(dist)
+            new = jnp.where(active.any(), active,
+                            jax.nn.one_hot(nearest, len(ab), dtype=bool) & (dist[nearest] < GRASP_RADIUS))
+            data = data.replace(eq_active=data.eq_active.at[idx.art_eq].set(new & close))
+        mw = self.world_model(fields)
+        cfg = osc.OscConfig(substeps=self.substeps)
+        data, ctl = osc.control_step(mw, data, ctl, action_frames.libero_action(a, site_rot), idx=idx.robot, cfg=cfg)
+        return data, fields, ctl
 
     def _step_world(self, data, fields, task, action):
         idx = self.index
@@ -262,9 +321,12 @@ class Core:
     @functools.cached_property
     def step_fn(self):
         def step(state: EnvState, action):
+            if self.is_panda:
+                data, fields, ctl = jax.vmap(self._step_panda)(state.data, state.model, state.task, state.controller, action)
+                return state.replace(data=data, model=fields, steps=state.steps + 1, controller=ctl)
             data, fields = jax.vmap(self._step_world)(state.data, state.model, state.task, action)
             return state.replace(data=data, model=fields, steps=state.steps + 1)
-        return jax.jit(step)
+        return compiling.jit(step)
 
     def mujoco_copy(self, state: EnvState, w: int):
         """World w of a state as CPU MuJoCo (MjModel with its per-world fields, MjData with its state)."""
@@ -285,8 +347,14 @@ class Core:
 
     # ---- observation / success ----
     def ee_state(self, data):
-        """[N, 8] = x, y, z, roll, pitch, yaw, finger_left, finger_right."""
+        """[N, 8] = x, y, z, roll, pitch, yaw, finger_left, finger_right (base frame; openings >= 0)."""
         q = data.qpos
+        if self.is_panda:
+            rob = self.index.robot
+            pos = data.site_xpos[:, rob.site] - jnp.asarray(self.spec.base_pos, jnp.float32)   # [N, 3]
+            rpy = jax.vmap(action_frames.euler_xyz)(data.site_xmat[:, rob.site].reshape(-1, 3, 3))
+            fingers = q[..., rob.finger_qpos] * jnp.array([1.0, -1.0])
+            return jnp.concatenate([pos, rpy, fingers], -1).astype(jnp.float32)
         i = self.index.arm_qpos
         return jnp.concatenate([q[..., i[:3]], q[..., i[5:6]], q[..., i[4:5]], q[..., i[3:4]],
                                 q[..., self.index.finger_qpos]], -1).astype(jnp.float32)
@@ -313,18 +381,33 @@ class Core:
                                                geom_size=geom_size, geom_rgba=rgba)
             n = image.shape[0]
             return dict(image=image, depth=depth, camera_intrinsics=jnp.broadcast_to(K, (n, 3, 3)),
-                        camera_extrinsics=state.cam_to_base, state=self.ee_state(state.data))
-        return jax.jit(observe)
+                        camera_extrinsics=jnp.asarray(self.base_from_scene) @ state.cam_to_base,
+                        state=self.ee_state(state.data))
+        return compiling.jit(observe)
 
     @functools.cached_property
     def success_fn(self):
         def one(data, task):
             return predicates.all_goals_hold(task, data, self.index, self.arts)
-        return jax.jit(lambda s: jax.vmap(one)(s.data, s.task))
+        return compiling.jit(lambda s: jax.vmap(one)(s.data, s.task))
+
+
+def default_substeps(robot: str) -> int:
+    return osc.SUBSTEPS if robot == "panda" else SUBSTEPS
+
+
+def agentview(spec: scene.SceneSpec) -> dict:
+    """The third-person camera of a scene: LIBERO's agentview of its problem type for the Panda (arenas.py);
+    the kitchen's for every hand scene."""
+    if spec.robot != "panda":
+        return AGENTVIEW
+    problem = {t.record.get("problem", "") for t in suites.scenes()[spec.name]}.pop()
+    a = arenas.arena_of(problem)
+    return dict(eye=a.agentview_pos, target=a.agentview_target, fovy_deg=a.agentview_fovy)
 
 
 @functools.lru_cache(maxsize=CORES_KEPT)
-def get_core(scene_name: str, image_size: int = 224, substeps: int = SUBSTEPS) -> Core:
+def get_core(scene_name: str, image_size: int = 224, substeps: int | None = None, robot: str = "hand") -> Core:
     """Shared per (scene, image size, substeps): every Env of that scene reuses the compiled functions.
 
     Only the CORES_KEPT most recently used stay alive: one compiled scene holds ~6,000 memory maps of
@@ -332,29 +415,32 @@ def get_core(scene_name: str, image_size: int = 224, substeps: int = SUBSTEPS) -
     libero_90's 20 scenes would fail ("LLVM ... Cannot allocate memory") if it kept them all. Callers
     go scene by scene (`Env.scene_batches`), so an evicted scene is rarely needed again.
     """
-    spec = layout.scene_spec(scene_name)
+    spec = layout.scene_spec(scene_name, robot=robot)
     model = scene.load_model(spec)
     # Sparse mass matrix on CPU: two batched LAPACK Cholesky kernels running concurrently deadlock XLA's
     # small CPU thread pool once the batch is large (seen at 100 worlds on 2 cores); accelerators keep dense.
     model.opt.jacobian = (mujoco.mjtJacobian.mjJAC_SPARSE if jax.default_backend() == "cpu"
                           else mujoco.mjtJacobian.mjJAC_DENSE)
-    cam = camera.CameraSpec(height=image_size, width=image_size, **AGENTVIEW)
+    cam = camera.CameraSpec(height=image_size, width=image_size, **agentview(spec))
     return Core(spec=spec, model=model, mx=mjx.put_model(model), index=scene.scene_index(model, spec),
-                cam=cam, substeps=substeps)
+                cam=cam, substeps=substeps or default_substeps(robot))
 
 
 class Env:
     """One suite over its scenes' cores; tasks and initial states are chosen per world at reset."""
 
-    def __init__(self, suite: str, image_size: int = 224, substeps: int = SUBSTEPS):
+    def __init__(self, suite: str, image_size: int = 224, substeps: int | None = None, robot: str = "hand"):
+        if robot not in scene.ROBOTS:
+            raise ValueError(f"Env robot must be one of {scene.ROBOTS}, got {robot!r}")
         self.suite = suite
         self.tasks = suites.get_suite(suite)
-        self.image_size, self.substeps = image_size, substeps
+        self.robot = robot
+        self.image_size, self.substeps = image_size, substeps or default_substeps(robot)
         self.scenes = tuple(dict.fromkeys(t.scene for t in self.tasks))
         self._tables = {}
 
     def core_of(self, scene_name: str) -> Core:
-        return get_core(scene_name, self.image_size, self.substeps)
+        return get_core(scene_name, self.image_size, self.substeps, self.robot)
 
     @property
     def core(self) -> Core:
@@ -433,5 +519,5 @@ class Env:
         return self.core_of(state.scene).success_fn(state)
 
 
-def make_env(suite: str, image_size: int = 224, substeps: int = SUBSTEPS) -> Env:
-    return Env(suite, image_size, substeps)
+def make_env(suite: str, image_size: int = 224, substeps: int | None = None, robot: str = "hand") -> Env:
+    return Env(suite, image_size, substeps, robot)

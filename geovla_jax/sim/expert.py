@@ -25,7 +25,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from geovla_jax.sim import layout, per_scene, predicates
+from geovla_jax.shared import compiling
+from geovla_jax.sim import action_frames, layout, per_scene, predicates
 from geovla_jax.sim.env import ACTION_SCALE, Core, EnvState
 
 WAIT = 3                   # control steps to hold while the gripper closes / opens
@@ -75,11 +76,26 @@ def _rotate(v, axis, angle):
     return v * c + jnp.cross(axis, v) * s + axis * jnp.dot(axis, v) * (1 - c)
 
 
+# With the Panda (env robot="panda"): OSC_POSE moves the grip site ~1.2 cm per step under a full action
+# (the hand: ~5 cm), so position errors are amplified (the goal leads the site; the controller's own
+# damping keeps it from overshooting), the gripper's ramp takes 8 steps to close, and "pointing down" is
+# roll = pi in our Euler angles (the site's z axis points down at LIBERO's init_qpos).
+PANDA_GAIN = 2.5
+PANDA_WAIT = 10
+PANDA_ROLL = np.pi
+
+
 def _world_action(core: Core, data, task, es, noise_scale):
     idx, arts = core.index, core.arts
     q = data.qpos
-    ee = q[idx.arm_qpos[:3]]
-    ee_rpy = jnp.stack([q[idx.arm_qpos[5]], q[idx.arm_qpos[4]], q[idx.arm_qpos[3]]])
+    is_panda = core.is_panda
+    if is_panda:
+        ee, ee_rot = core.grip_site(data)
+        ee_rpy = action_frames.euler_xyz(ee_rot)
+    else:
+        ee = q[idx.arm_qpos[:3]]
+        ee_rpy = jnp.stack([q[idx.arm_qpos[5]], q[idx.arm_qpos[4]], q[idx.arm_qpos[3]]])
+    wait = PANDA_WAIT if is_panda else WAIT
     n_goals = jnp.sum(task.goal_kind != layout.GOAL_NONE)
     # Closed loop over the rows: a stage whose row already holds is skipped when it starts, and once every
     # stage ran, a row that does not hold (a knob turned back, an object that fell) is done again.
@@ -98,7 +114,7 @@ def _world_action(core: Core, data, task, es, noise_scale):
     k = task.goal_slot[g]
     sbody = jnp.asarray(idx.slot_body)[k]
     obj_pos, obj_mat = data.xpos[sbody], data.xmat[sbody]
-    held = predicates.held(data, idx)[k]
+    held = predicates.held(data, idx, task)[k]
     grasp = obj_pos + obj_mat @ task.slot_grasp[k] + es.offset
 
     # --- its destination: on an object, or a region of a body (table: the world body)
@@ -139,7 +155,7 @@ def _world_action(core: Core, data, task, es, noise_scale):
     hinge_wp = anchor + _rotate(handle - anchor, axis, turn)
     manip_wp = jnp.where(art.slide, slide_wp, hinge_wp)
     manip_done = jnp.where(opening, aq > art.open_above, aq < art.closed_below)
-    art_held = data.eq_active[art.eq]
+    art_held = data.eq_active[art.eq] if len(idx.art_eq) else jnp.array(False)
 
     # --- waypoints per phase
     target = jnp.where(is_pick, grasp, handle)
@@ -162,19 +178,19 @@ def _world_action(core: Core, data, task, es, noise_scale):
     align_goal = ee_rpy[2] + _wrap(d_yaw - obj_yaw, np.pi)
     carrying = is_pick & (es.phase >= 3) & (es.phase <= 6)
     yaw_goal = jnp.where(es.phase <= 2, grip_goal + es.rot_bias[2], jnp.where(carrying, align_goal, ee_rpy[2]))
-    rot_goal = jnp.stack([es.rot_bias[0], es.rot_bias[1], yaw_goal])
+    rot_goal = jnp.stack([es.rot_bias[0] + (PANDA_ROLL if is_panda else 0.0), es.rot_bias[1], yaw_goal])
     rot_err = _wrap(rot_goal - ee_rpy, 2 * np.pi)
 
     waiting = (es.phase == 2) | (es.phase == 7)
     phase_done = jnp.stack([
         (xy_err < TOL_COARSE) & (jnp.abs(err[2]) < 0.02) & (jnp.abs(rot_err[2]) < 0.15),
         dist < TOL_FINE,
-        es.counter >= WAIT,
+        es.counter >= wait,
         jnp.where(is_pick, ee[2] > travel - 0.02, manip_done),
         ~is_pick | ((xy_err < TOL_COARSE) & (jnp.abs(err[2]) < 0.02) & (jnp.abs(rot_err[2]) < 0.1)),
         ~is_pick | (dist < TOL_COARSE),
         ~is_pick | (dist < TOL_FINE),
-        es.counter >= WAIT,
+        es.counter >= wait,
         dist < TOL_COARSE,
         ee[2] > travel - 0.03,
     ])[es.phase]
@@ -183,7 +199,7 @@ def _world_action(core: Core, data, task, es, noise_scale):
     key, k_noise = jax.random.split(es.key)
     fine = (es.phase == 1) | (es.phase == 6) | waiting
     noise = jax.random.normal(k_noise, (6,)) * noise_scale * jnp.where(fine, 0.02, 0.08)
-    trans = jnp.clip(err / ACTION_SCALE[:3], -1, 1)
+    trans = jnp.clip(err / ACTION_SCALE[:3] * (PANDA_GAIN if is_panda else 1.0), -1, 1)
     rot = jnp.clip(rot_err / ACTION_SCALE[3:], -1, 1)
     action = jnp.concatenate([trans, rot]) + noise
     action = jnp.where(waiting, action * jnp.array([1, 1, 1, 0, 0, 0]), action)
@@ -209,7 +225,7 @@ def policy(core: Core, noise_scale: float = 1.0):
     def act(state: EnvState, es: ExpertState):
         per_world = jax.vmap(lambda d, t, e: _world_action(core, d, t, e, noise_scale))
         return per_world(state.data, state.task, es)
-    return jax.jit(act)
+    return compiling.jit(act)
 
 
 def run(env, task_ids, init_ids, rng, *, max_steps: int | None = None, observe: bool = False,

@@ -21,7 +21,7 @@ import flax.struct
 import jax
 import numpy as np
 
-from geovla_jax.sim import fixtures, objects, scene, suites
+from geovla_jax.sim import arenas, fixtures, objects, scene, suites
 
 PLACE_ABSENT, PLACE_TABLE, PLACE_ATTACHED = 0, 1, 2
 GOAL_NONE, GOAL_ON, GOAL_IN, GOAL_OPEN, GOAL_CLOSE = 0, 1, 2, 3, 4
@@ -82,9 +82,14 @@ def _where(task) -> str:
 
 
 @functools.lru_cache(maxsize=None)
-def scene_spec(name: str, max_geom_pairs: int = 6) -> scene.SceneSpec:
-    """The model of one LIBERO scene: the union of its tasks' fixtures and objects, enough free slots."""
+def scene_spec(name: str, max_geom_pairs: int = 6, robot: str = "hand") -> scene.SceneSpec:
+    """The model of one LIBERO scene: the union of its tasks' fixtures and objects, enough free slots, and
+    the robot (with the Panda: its base where LIBERO's problem type puts it, arenas.py)."""
     tasks = suites.scenes()[name]
+    problems = {t.record.get("problem", "") for t in tasks}
+    if len(problems) != 1:
+        raise LayoutError(f"scene {name}: its tasks span LIBERO problem types {sorted(problems)}")
+    arena = arenas.arena_of(problems.pop()) if robot == "panda" else None
     tables, fixture_list, object_list = set(), {}, {}
     for t in tasks:
         for inst, cat in t.fixtures.items():
@@ -106,7 +111,8 @@ def scene_spec(name: str, max_geom_pairs: int = 6) -> scene.SceneSpec:
     parts = max([len(objects.CATEGORIES[object_list[o]].parts) for o in moved] or [1])
     return scene.SceneSpec(name=name, table=tables.pop(), fixtures=tuple(fixture_list.items()),
                            objects=tuple(object_list.items()), slots=slots, slot_parts=parts,
-                           max_geom_pairs=max_geom_pairs)
+                           max_geom_pairs=max_geom_pairs, robot=robot,
+                           base_pos=arena.base_pos if arena else (0.0, 0.0, 0.0), mount=arena.mount if arena else True)
 
 
 def expert_order(task) -> list:

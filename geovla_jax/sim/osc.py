@@ -37,6 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
+from geovla_jax.shared import compiling
 from geovla_jax.sim.panda import PandaIndex
 
 SUBSTEPS = 25                      # 25 x 2 ms = one 20 Hz control step (robosuite's timing)
@@ -206,16 +207,13 @@ def control_step(model: mjx.Model, data, state: OscState, action, *, idx: PandaI
 
 
 def jit(fn, **kwargs):
-    """jax.jit for functions that run MJX over the robot: on CPU without XLA's fusion emitters.
-
-    Why: MJX's kinematics composes each body's pose from its parent's, level by level down the tree, and
-    XLA CPU's fusion emitters (jax 0.10) duplicate that chain of quaternion products into every consumer,
-    so its cost grows about tenfold per level past depth 5: mjx.kinematics alone takes 85 ms on an
-    8-deep hinge chain (0.5 ms at depth 5) and ~80 ms on this 12-deep robot; with the emitters off it is
-    0.5 ms at any depth here. The option is per compilation, so nothing else in the process changes."""
-    if jax.default_backend() == "cpu":
-        kwargs.setdefault("compiler_options", {}).setdefault("xla_cpu_use_fusion_emitters", False)
-    return jax.jit(fn, **kwargs)
+    """jax.jit for functions that run MJX over the robot (shared/compiling.jit: on CPU without XLA's fusion
+    emitters). Why it matters most here: MJX's kinematics composes each body's pose from its parent's, level
+    by level down the tree, and XLA CPU's fusion emitters (jax 0.10) duplicate that chain of quaternion
+    products into every consumer, so its cost grows about tenfold per level past depth 5: mjx.kinematics
+    alone takes 85 ms on an 8-deep hinge chain (0.5 ms at depth 5) and ~80 ms on this 12-deep robot; with
+    the emitters off it is 0.5 ms at any depth here."""
+    return compiling.jit(fn, **kwargs)
 
 
 def jit_control_step(idx: PandaIndex, cfg: OscConfig = OscConfig(), batched: bool = False):

@@ -17,7 +17,8 @@ What differs from robosuite (on purpose, so MJX stays fast):
   - contacts, after mujoco_playground's MJX Panda: only the hand box and the two finger pads collide
     (robosuite's pad boxes, friction 2, solref 0.01 0.5); the links and the mount are drawn, not
     collided (`arm_collision=True` lets the links touch surfaces). Classes by contype / conaffinity in
-    scene.py's bits: GRIPPER (contype 0, conaffinity 3) touches OBJECT (contype 1) and SURFACE (contype 2)
+    scene.py's bits: GRIPPER (contype 0, conaffinity 7) touches OBJECT (contype 1), SURFACE (contype 2) and
+    GRASPABLE (contype 4: the visual parts of carried objects, so the fingers can close on a bowl's walls)
     geoms but not itself.
 
 Frames: names are prefixed (`prefix`, default "panda/"); `attach` adds the body tree under a worldbody at
@@ -49,7 +50,7 @@ FINGER_RANGE = ((0.0, 0.04), (-0.04, 0.0))
 TIMESTEP = 0.002                   # robosuite's SIMULATION_TIMESTEP; 25 substeps per 20 Hz control step
 SITE = "grip_site"
 
-GRIPPER = dict(contype="0", conaffinity="3")   # hits scene.OBJECT (contype 1) and scene.SURFACE (contype 2)
+GRIPPER = dict(contype="0", conaffinity="7")   # hits scene.OBJECT (contype 1), SURFACE (2) and GRASPABLE (4)
 LINK_SURFACE = dict(contype="0", conaffinity="2")  # links with arm_collision: surfaces only
 VISUAL = dict(contype="0", conaffinity="0")
 SURFACE = dict(contype="2", conaffinity="0")   # scene.SURFACE (the test model's table)
@@ -154,10 +155,11 @@ def _mount(parent, p):
 
 
 def attach(root: ET.Element, world: ET.Element, prefix: str = PREFIX, base_pos=BASE_POS,
-           arm_collision: bool = False) -> ET.Element:
+           arm_collision: bool = False, mount: bool = True) -> ET.Element:
     """Add the robot to an MJCF tree: its body tree under `world` (a worldbody or any body) at `base_pos`,
     its 9 actuators (7 torque motors, 2 finger position servos) under `root`'s <actuator>, and contact
-    exclusions of neighbouring links under `root`'s <contact>. Returns the base body."""
+    exclusions of neighbouring links under `root`'s <contact>. `mount=False` is LIBERO's OnTheGroundPanda
+    (living room and floor scenes, sim/arenas.py). Returns the base body."""
     p = prefix
     base = ET.SubElement(world, "body", dict(name=f"{p}base", pos=_fmt(base_pos)))
     parent = base
@@ -177,7 +179,8 @@ def attach(root: ET.Element, world: ET.Element, prefix: str = PREFIX, base_pos=B
     flange = ET.SubElement(parent, "body", dict(name=f"{p}right_hand", pos="0 0 0.1065", quat="0.924 0 0 -0.383"))
     _inertial(flange, (0, 0, 0), 0.5, (0.05, 0.05, 0.05))
     _gripper(flange, p)
-    _mount(base, p)
+    if mount:
+        _mount(base, p)
 
     actuator = root.find("actuator")
     if actuator is None:

@@ -29,9 +29,28 @@ def object_body(index, task, o):
                      jnp.asarray(index.object_body)[o])
 
 
-def held(d, index):
-    """[F] whether each slot object is welded to the hand."""
-    return d.eq_active[jnp.asarray(index.slot_eq)]
+HOLD_REACH = (0.03, 0.03, 0.04)   # m: a held object's grasp point lies this close to the Panda's grip site
+SQUEEZE = 0.002                   # m the finger servos' targets lie past the fingers when they press on something
+EMPTY_GAP = 0.004                 # m: fingers closer than this hold nothing
+
+
+def held(d, index, task):
+    """[F] whether each slot object is held: welded to the hand, or (Panda) squeezed between the fingers.
+
+    The Panda holds by friction, so held is a state test: both finger servos pushing past the fingers'
+    positions (blocked by something), the fingers not closed on air, and the object's grasp point between
+    them, within HOLD_REACH of the grip site in the site's frame."""
+    rob = index.robot
+    if rob is None:
+        return d.eq_active[jnp.asarray(index.slot_eq)]
+    q = d.qpos[jnp.asarray(rob.finger_qpos)]
+    target = d.ctrl[jnp.asarray(rob.finger_act)]
+    squeezing = (q[0] - target[0] > SQUEEZE) & (target[1] - q[1] > SQUEEZE) & (q[0] - q[1] > EMPTY_GAP)
+    site, rot = d.site_xpos[rob.site], d.site_xmat[rob.site].reshape(3, 3)
+    sb = jnp.asarray(index.slot_body)
+    grasp = d.xpos[sb] + jnp.einsum("kij,kj->ki", d.xmat[sb], task.slot_grasp)
+    local = jnp.abs((grasp - site) @ rot)
+    return squeezing & jnp.all(local < jnp.asarray(HOLD_REACH), axis=-1)
 
 
 def goal_holds(g, task, d, index, arts):
@@ -41,7 +60,7 @@ def goal_holds(g, task, d, index, arts):
     pa = d.xpos[body_a]
     dof = jnp.asarray(index.slot_dof)[k]
     still = jnp.linalg.norm(jnp.stack([d.qvel[dof], d.qvel[dof + 1], d.qvel[dof + 2]])) < STILL
-    settled = ~held(d, index)[k] & still
+    settled = ~held(d, index, task)[k] & still
 
     b = task.goal_obj[g]
     pb = d.xpos[object_body(index, task, b)]

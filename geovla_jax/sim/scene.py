@@ -21,7 +21,13 @@ Contact classes by contype/conaffinity, so only slot objects are ever tested aga
 MJX's broad phase keeps the nearest `max_geom_pairs` pairs per geom-type group (the table plane is
 never culled). On CPU `env.get_core` switches the mass matrix to sparse (see env.py).
 
-Grasping (documented simplification): the fingers are actuated but do not collide. A grasp is an MJX
+With `robot="panda"` (SceneSpec.robot) the hand is replaced by LIBERO's Panda on its per-problem base
+(panda.py, arenas.py), stepped at 2 ms under OSC_POSE (osc.py): slot objects are then held by finger
+friction alone (no weld; every slot box collides with the fingers, the visual ones as GRASPABLE), and
+only drawer / door handles and the knob keep their connect constraint (to the gripper body), because
+their fixtures have no colliding handle geometry to pull on (docs/architecture.md §8).
+
+Grasping with the Cartesian hand (documented simplification): the fingers are actuated but do not collide. A grasp is an MJX
 equality constraint toggled per world by the environment when the gripper closes near a grasp point:
 a `weld` to a slot object, whose relative pose the environment writes at the moment of grasping (so
 nothing jumps and a carried object keeps its orientation), or a `connect` to a drawer / door / knob
@@ -40,11 +46,13 @@ import xml.etree.ElementTree as ET
 import mujoco
 import numpy as np
 
-from geovla_jax.sim import fixtures, objects
+from geovla_jax.sim import fixtures, objects, panda
 
 SURFACE = dict(contype="2", conaffinity="0")
 OBJECT = dict(contype="1", conaffinity="3")
 VISUAL = dict(contype="0", conaffinity="0")
+GRASPABLE = dict(contype="4", conaffinity="0")   # touched by the Panda's fingers only (panda.GRIPPER)
+ROBOTS = ("hand", "panda")
 
 TIMESTEP = 0.01          # s; 5 substeps per 20 Hz control step
 FINGER_OPEN = 0.04       # m, each finger's slide position when open
@@ -62,6 +70,13 @@ class SceneSpec:
     slots: int                      # free bodies
     slot_parts: int                 # boxes per slot
     max_geom_pairs: int = 6
+    robot: str = "hand"             # "hand" (the Cartesian hand) or "panda" (LIBERO's robot)
+    base_pos: tuple = (0.0, 0.0, 0.0)   # the Panda's link0 (arenas.py); unused by the hand
+    mount: bool = True              # the Panda stands on a RethinkMount
+
+    def __post_init__(self):
+        if self.robot not in ROBOTS:
+            raise ValueError(f"SceneSpec.robot must be one of {ROBOTS}, got {self.robot!r}")
 
 
 def _fmt(values) -> str:
@@ -121,10 +136,14 @@ def _fixture(world, name, model: fixtures.FixtureModel):
 
 def build_mjcf(spec: SceneSpec) -> str:
     """The scene as an MJCF string."""
+    is_panda = spec.robot == "panda"
     root = ET.Element("mujoco", dict(model=f"libero_{spec.name}"))
     ET.SubElement(root, "compiler", dict(angle="radian", autolimits="true"))
-    ET.SubElement(root, "option", dict(timestep=str(TIMESTEP), iterations="6", ls_iterations="8",
-                                       gravity="0 0 -9.81"))
+    if is_panda:
+        ET.SubElement(root, "option", panda.option_attrs(iterations=PANDA_ITERATIONS))
+    else:
+        ET.SubElement(root, "option", dict(timestep=str(TIMESTEP), iterations="6", ls_iterations="8",
+                                           gravity="0 0 -9.81"))
     custom = ET.SubElement(root, "custom")
     ET.SubElement(custom, "numeric", dict(name="max_geom_pairs", data=str(spec.max_geom_pairs)))
     table_rgba = fixtures.TABLES[spec.table]
@@ -132,7 +151,10 @@ def build_mjcf(spec: SceneSpec) -> str:
     ET.SubElement(asset, "material", dict(name="table_mat", rgba=_fmt(table_rgba)))  # mjx.ray needs one
     world = ET.SubElement(root, "worldbody")
     _geom(world, "table", "plane", (3, 3, 0.05), (0, 0, 0), table_rgba, SURFACE)
-    _gripper(world)
+    if is_panda:
+        panda.attach(root, world, base_pos=spec.base_pos, mount=spec.mount)
+    else:
+        _gripper(world)
     for name, category in spec.fixtures:
         _fixture(world, name, fixtures.FIXTURES[category])
     for name, category in spec.objects:
@@ -143,18 +165,22 @@ def build_mjcf(spec: SceneSpec) -> str:
         ET.SubElement(body, "inertial", dict(pos="0 0 0.03", mass=str(SLOT_MASS), diaginertia="2e-4 2e-4 2e-4"))
         ET.SubElement(body, "joint", dict(name=f"slot{k}", type="free", damping="0.002"))
         for p in range(spec.slot_parts):
-            cls = OBJECT if p == 0 else VISUAL
+            cls = OBJECT if p == 0 else (GRASPABLE if is_panda else VISUAL)
             _geom(body, f"slot{k}/{p}", "box", (0.01, 0.01, 0.01), (0, 0, 0.01), (0.5, 0.5, 0.5, 1), cls,
                   **(dict(friction="1 0.01 0.001") if p == 0 else {}))
     stand = ET.SubElement(world, "body", dict(name="stand", mocap="true", pos=_fmt((0, 0, HIDDEN_Z))))
     _geom(stand, "stand", "box", (0.05, 0.05, 0.01), (0, 0, 0), (0.45, 0.45, 0.5, 1))
     equality = ET.SubElement(root, "equality")
-    for k in range(spec.slots):
-        ET.SubElement(equality, "weld", dict(name=f"grasp_slot{k}", body1="hand", body2=f"slot{k}", active="false"))
+    holder = grip_body_name(spec)
+    if not is_panda:
+        for k in range(spec.slots):
+            ET.SubElement(equality, "weld", dict(name=f"grasp_slot{k}", body1="hand", body2=f"slot{k}", active="false"))
     for name, category in spec.fixtures:
         for art_name in fixtures.FIXTURES[category].articulations:
-            ET.SubElement(equality, "connect", dict(name=f"grasp_{art_body(name, art_name)}", body1="hand",
+            ET.SubElement(equality, "connect", dict(name=f"grasp_{art_body(name, art_name)}", body1=holder,
                                                     body2=art_body(name, art_name), anchor="0 0 0", active="false"))
+    if is_panda:
+        return ET.tostring(root, encoding="unicode")
     actuator = ET.SubElement(root, "actuator")
     for joint, kp in (("ee_x", 800), ("ee_y", 800), ("ee_z", 800), ("ee_yaw", 20), ("ee_pitch", 20),
                       ("ee_roll", 20), ("finger_left", 100), ("finger_right", 100)):
@@ -162,13 +188,24 @@ def build_mjcf(spec: SceneSpec) -> str:
     return ET.tostring(root, encoding="unicode")
 
 
+def grip_body_name(spec: SceneSpec) -> str:
+    """The body a handle's connect constraint holds on to: the hand, or the Panda's gripper."""
+    return panda.PREFIX + "right_gripper" if spec.robot == "panda" else "hand"
+
+
+# The grasp point in the holder's frame: the hand's origin, or the Panda's grip site (0.097 m along the
+# gripper body's z, panda.py).
+GRIP_POINT = {"hand": (0.0, 0.0, 0.0), "panda": (0.0, 0.0, 0.097)}
+PANDA_ITERATIONS = 10
+
+
 def load_model(spec: SceneSpec) -> mujoco.MjModel:
-    """Compile the scene; a handle's connect anchors the hand origin to the handle point."""
+    """Compile the scene; a handle's connect anchors the grasp point (GRIP_POINT) to the handle point."""
     model = mujoco.MjModel.from_xml_string(build_mjcf(spec))
     for name, category in spec.fixtures:
         for art_name, art in fixtures.FIXTURES[category].articulations.items():
             eq = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_EQUALITY, f"grasp_{art_body(name, art_name)}")
-            model.eq_data[eq, 0:3] = 0.0
+            model.eq_data[eq, 0:3] = GRIP_POINT[spec.robot]
             model.eq_data[eq, 3:6] = art.handle
     return model
 
@@ -196,7 +233,8 @@ class SceneIndex:
     burner_art: np.ndarray        # [B] articulation index of the knob of each burner
     geom: dict                    # geom name -> id
     body: dict                    # body name -> id
-    hand_body: int
+    hand_body: int                # the body holding grasps: the hand, or the Panda's gripper
+    robot: object = None          # panda.PandaIndex of a Panda scene (arm_qpos / finger_qpos are then empty)
 
 
 def scene_index(model: mujoco.MjModel, spec: SceneSpec) -> SceneIndex:
@@ -216,15 +254,19 @@ def scene_index(model: mujoco.MjModel, spec: SceneSpec) -> SceneIndex:
     bodies = {mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, b): b for b in range(model.nbody)}
     arts = [(name, a) for name, cat in spec.fixtures for a in fixtures.FIXTURES[cat].articulations]
     burners = [(geoms[f"{name}/2"], arts.index((name, "knob"))) for name, cat in spec.fixtures if cat == "flat_stove"]
+    is_panda = spec.robot == "panda"
+    hand = () if is_panda else ("ee_x", "ee_y", "ee_z", "ee_yaw", "ee_pitch", "ee_roll")
+    hand_fingers = () if is_panda else ("finger_left", "finger_right")
     return SceneIndex(
-        arm_qpos=np.array([model.jnt_qposadr[jid(j)] for j in ("ee_x", "ee_y", "ee_z", "ee_yaw", "ee_pitch", "ee_roll")]),
-        finger_qpos=np.array([model.jnt_qposadr[jid(f"finger_{s}")] for s in ("left", "right")]),
+        arm_qpos=np.array([model.jnt_qposadr[jid(j)] for j in hand], int),
+        finger_qpos=np.array([model.jnt_qposadr[jid(j)] for j in hand_fingers], int),
         slot_qpos=np.array([model.jnt_qposadr[jid(f"slot{k}")] for k in range(spec.slots)], int),
         slot_dof=np.array([model.jnt_dofadr[jid(f"slot{k}")] for k in range(spec.slots)], int),
         slot_body=np.array([bid(f"slot{k}") for k in range(spec.slots)], int),
         slot_geoms=np.array([[geoms[f"slot{k}/{p}"] for p in range(spec.slot_parts)] for k in range(spec.slots)],
                             int).reshape(spec.slots, spec.slot_parts),
-        slot_eq=np.array([nid(mujoco.mjtObj.mjOBJ_EQUALITY, f"grasp_slot{k}") for k in range(spec.slots)], int),
+        slot_eq=np.array([] if is_panda else [nid(mujoco.mjtObj.mjOBJ_EQUALITY, f"grasp_slot{k}")
+                                              for k in range(spec.slots)], int),
         stand_geom=geoms["stand"], stand_mocap=int(model.body_mocapid[bid("stand")]),
         fixture_body=np.array([bid(n) for n, _ in spec.fixtures], int),
         object_mocap=np.array([model.body_mocapid[bid(n)] for n, _ in spec.objects], int),
@@ -234,5 +276,6 @@ def scene_index(model: mujoco.MjModel, spec: SceneSpec) -> SceneIndex:
         art_eq=np.array([nid(mujoco.mjtObj.mjOBJ_EQUALITY, f"grasp_{art_body(n, a)}") for n, a in arts], int),
         art_names=tuple(arts),
         burner_geom=np.array([g for g, _ in burners], int), burner_art=np.array([a for _, a in burners], int),
-        geom=geoms, body=bodies, hand_body=bid("hand"),
+        geom=geoms, body=bodies, hand_body=bid(grip_body_name(spec)),
+        robot=panda.index(model) if is_panda else None,
     )

@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 
 from geovla_jax.models.geovla import GeoVLA, init_params
-from geovla_jax.shared import parallel, transforms
+from geovla_jax.shared import compiling, parallel, transforms
 from geovla_jax.shared.batch import check_batch, expected_shapes
 from geovla_jax.training.optimizer import make_optimizer
 from geovla_jax.training.state import TrainState, create_train_state, state_shardings
@@ -50,9 +50,9 @@ class Trainer:
         rep = parallel.replicated(mesh)
         batch_shardings = jax.tree.map(lambda _: self.batch_sharding, self.abstract_batch)
         self._jitted = {
-            "init": jax.jit(init, out_shardings=self.state_sharding),
-            "init_from_vlm": jax.jit(init, out_shardings=self.state_sharding, donate_argnums=(1,)),
-            "train_step": jax.jit(lambda s, b: train_step(config, self.model, self.optimizer, s, b),
+            "init": compiling.jit(init, out_shardings=self.state_sharding),
+            "init_from_vlm": compiling.jit(init, out_shardings=self.state_sharding, donate_argnums=(1,)),
+            "train_step": compiling.jit(lambda s, b: train_step(config, self.model, self.optimizer, s, b),
                                   in_shardings=(self.state_sharding, batch_shardings),
                                   out_shardings=(self.state_sharding, rep), donate_argnums=(0,)),
         }

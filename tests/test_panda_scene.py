@@ -1,0 +1,89 @@
+"""LIBERO's Panda in a LIBERO scene (env robot="panda"): friction grasps under OSC_POSE, our action convention
+mapped to LIBERO's, observations in the robot's base frame."""
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from geovla_jax.libero import frames
+from geovla_jax.sim import action_frames, arenas, env as env_lib, expert, predicates, scene
+
+SUITE, TASK = "libero_object", 0          # pick a grocery item, place it in the basket (LIBERO's floor scene)
+INITS = (0, 1)
+
+
+@pytest.fixture(scope="module")
+def rollout():
+    env = env_lib.make_env(SUITE, image_size=32, robot="panda")
+    state = env.reset(jax.random.PRNGKey(0), [TASK] * len(INITS), list(INITS))
+    core = env.core_of(state.scene)
+    first = env.observe(state)
+    es = expert.init(jax.random.PRNGKey(1), len(INITS))
+    act = expert.policy(core)
+    held_lift = np.zeros(len(INITS))          # highest rise of the carried object while held, per world
+    success = np.zeros(len(INITS), bool)
+    slot = np.asarray(state.task.goal_slot[:, 0])
+    body = core.index.slot_body[slot]
+    z0 = np.asarray(state.data.xpos)[np.arange(len(INITS)), body, 2]
+    held_fn = jax.jit(jax.vmap(lambda d, t: predicates.held(d, core.index, t)))
+    for _ in range(env.max_steps()):
+        action, es = act(state, es)
+        state = env.step(state, action)
+        held = np.asarray(held_fn(state.data, state.task))[np.arange(len(INITS)), slot]
+        z = np.asarray(state.data.xpos)[np.arange(len(INITS)), body, 2]
+        held_lift = np.maximum(held_lift, np.where(held, z - z0, 0.0))
+        success |= np.asarray(env.success(state))
+        if success.all():
+            break
+    return dict(env=env, core=core, first=first, success=success, held_lift=held_lift)
+
+
+def test_expert_picks_and_places_by_friction_alone(rollout):
+    core = rollout["core"]
+    model = core.model
+    welds = [i for i in range(model.neq) if model.eq_type[i] == 1]     # mjEQ_WELD
+    assert not welds, "a Panda scene must hold slot objects by friction, not by weld constraints"
+    assert rollout["success"].all(), rollout["success"]
+    # The carried object rose with the closed fingers (well above anything the table could explain).
+    assert (rollout["held_lift"] > 0.08).all(), rollout["held_lift"]
+
+
+def test_reset_matches_libero_and_observations_are_in_the_base_frame(rollout):
+    core, obs = rollout["core"], rollout["first"]
+    spec = core.spec
+    problem = {t.record["problem"] for t in rollout["env"].tasks}.pop()
+    assert spec.base_pos == arenas.arena_of(problem).base_pos
+    # LIBERO's grip site after reset sits at link0 + (0.4515, 0, 0.2613) (robot_frames_probe.py); ours starts
+    # there up to the joints' reset noise (+-0.02 rad each), pointing down.
+    with open(arenas.FRAMES_PATH) as f:
+        row = json.load(f)["problems"][problem]
+    libero_site = np.subtract(row["grip_site_after_reset"]["pos_workspace"], row["link0"]["pos_workspace"])
+    state = np.asarray(obs["state"])
+    assert np.abs(state[:, :3] - libero_site).max() < 0.04, (state[:, :3], libero_site)
+    rot = frames.euler_xyz_to_matrix(state[:, 3:6].astype(np.float64))
+    assert (rot[:, 2, 2] < -0.98).all()                        # the site's z axis points down
+    assert np.allclose(state[:, 6:], 0.020833, atol=1e-4)      # PandaGripper.init_qpos
+    # camera -> base = (scene -> base) @ (camera -> scene): the base frame is link0's, a pure translation.
+    cam_scene = np.asarray(core.cam.extrinsics(0.0))
+    expected = cam_scene.copy()
+    expected[:3, 3] -= np.asarray(spec.base_pos)
+    assert np.allclose(np.asarray(obs["camera_extrinsics"]), expected, atol=1e-5)
+
+
+def test_libero_action_map_matches_the_bridge():
+    """The JAX map our Panda scenes apply equals libero/frames.py's (what the LIBERO bridge sends)."""
+    rng = np.random.default_rng(0)
+    fn = jax.jit(jax.vmap(action_frames.libero_action))
+    rpy = rng.uniform([-np.pi, -1.2, -np.pi], [np.pi, 1.2, np.pi], (64, 3))
+    rot = frames.euler_xyz_to_matrix(rpy)
+    action = rng.uniform(-1, 1, (64, 7))
+    ours = np.asarray(fn(action.astype(np.float32), rot.astype(np.float32)))
+    ref = frames.libero_action(action, rot, np.eye(3))
+    assert np.abs(ours - ref).max() < 2e-4, np.abs(ours - ref).max()
+
+
+def test_scene_spec_rejects_an_unknown_robot():
+    with pytest.raises(ValueError, match="robot"):
+        scene.SceneSpec(name="x", table="table", fixtures=(), objects=(), slots=1, slot_parts=1, robot="ur5")
