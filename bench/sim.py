@@ -5,6 +5,7 @@
         --clutter=120 --clutter_batch_sizes=1024 --sweep=16:8:256,8:4:256 --sweep_batch=1024      # GPU
     python bench/sim.py --batch_sizes=8 --image_size=224 --old_caster --clutter=120 --no_physics  # CPU
     python bench/sim.py --batch_sizes=1,8,32 --image_size=224 --largest       # + the largest scene's rows
+    python bench/sim.py --batch_sizes=1,8 --image_size=128 --largest --robots=hand,panda   # hand vs Panda
     nice -n 19 python bench/sim.py --compile --batch_sizes=8 --out=runs/sim_compile.json    # every scene
 
 Rows print as they are measured (a time limit keeps what was printed), in this order:
@@ -163,10 +164,10 @@ def caster_inputs(core, state):
     return state.data, size, rgba, jnp.broadcast_to(core.cam.intrinsics(), (n, 3, 3)), state.cam_to_base
 
 
-def scene_env(name: str, image_size: int):
+def scene_env(name: str, image_size: int, robot: str = "hand"):
     """An Env of a suite holding scene `name`, and that scene's task ids in it."""
     for suite in suites.SUITES:
-        env = sim_env.make_env(suite, image_size=image_size)
+        env = sim_env.make_env(suite, image_size=image_size, robot=robot)
         ids = [i for i, t in enumerate(env.tasks) if t.scene == name]
         if ids:
             return env, np.array(ids)
@@ -310,6 +311,8 @@ def main():
     p.add_argument("--sweep", default="", help="caster options tile:k_slots:chunk[:batch_tiles],... (--scene)")
     p.add_argument("--sweep_batch", type=int, default=0, help="worlds for the sweep (default: first batch size)")
     p.add_argument("--no_physics", action="store_true", help="render rows only")
+    p.add_argument("--robots", default="hand", help="robots of the scene rows, e.g. hand,panda (rows of a "
+                   "robot other than the hand are keyed '<robot>_render', '<robot>_physics', ...)")
     p.add_argument("--out", default="", help="optional JSON output path")
     args = p.parse_args()
     size, sizes = args.image_size, [int(n) for n in args.batch_sizes.split(",")]
@@ -356,7 +359,13 @@ def main():
         print(f"CPU MuJoCo (1 thread, {name}): {cpu['cpu_mujoco_physics_steps_per_s']:.0f} physics steps/s = "
               f"{cpu['cpu_mujoco_control_steps_per_s']:.0f} control steps/s", flush=True)
 
-    scene_rows(args.scene, env, tasks, "render", "physics")
+    robots = args.robots.split(",")
+    for robot in robots:
+        if robot == "hand":
+            scene_rows(args.scene, env, tasks, "render", "physics")
+        else:
+            r_env, r_tasks = scene_env(args.scene, size, robot)
+            scene_rows(args.scene, r_env, r_tasks, f"{robot}_render", f"{robot}_physics")
     if args.clutter:
         mx = mjx.put_model(mujoco.MjModel.from_xml_string(clutter_mjcf(args.clutter)))
         for n in [int(n) for n in args.clutter_batch_sizes.split(",")] if args.clutter_batch_sizes else sizes:
@@ -370,7 +379,10 @@ def main():
         print(f" largest: {name}, {big.model.ngeom} geoms, nv={big.model.nv}"
               f"{' = --scene: its rows are the render / physics rows' if name == args.scene else ''}", flush=True)
         if name != args.scene:
-            scene_rows(name, big_env, big_tasks, "largest_render", "largest_physics")
+            for robot in robots:
+                prefix = "" if robot == "hand" else f"{robot}_"
+                r_env, r_tasks = (big_env, big_tasks) if robot == "hand" else scene_env(name, size, robot)
+                scene_rows(name, r_env, r_tasks, f"{prefix}largest_render", f"{prefix}largest_physics")
     n = args.sweep_batch or sizes[0]
     for spec in filter(None, args.sweep.split(",")):
         options = dict(zip(("tile", "k_slots", "chunk", "batch_tiles"), map(int, spec.split(":"))))

@@ -16,10 +16,10 @@ INITS = (0, 1)
 
 @pytest.fixture(scope="module")
 def rollout():
-    env = env_lib.make_env(SUITE, image_size=32, robot="panda")
+    env = env_lib.make_env(SUITE, image_size=32, robot="panda", wrist_camera=True)
     state = env.reset(jax.random.PRNGKey(0), [TASK] * len(INITS), list(INITS))
     core = env.core_of(state.scene)
-    first = env.observe(state)
+    first, state0 = env.observe(state), state
     es = expert.init(jax.random.PRNGKey(1), len(INITS))
     act = expert.policy(core)
     held_lift = np.zeros(len(INITS))          # highest rise of the carried object while held, per world
@@ -37,7 +37,7 @@ def rollout():
         success |= np.asarray(env.success(state))
         if success.all():
             break
-    return dict(env=env, core=core, first=first, success=success, held_lift=held_lift)
+    return dict(env=env, core=core, first=first, state0=state0, success=success, held_lift=held_lift)
 
 
 def test_expert_picks_and_places_by_friction_alone(rollout):
@@ -70,6 +70,22 @@ def test_reset_matches_libero_and_observations_are_in_the_base_frame(rollout):
     expected = cam_scene.copy()
     expected[:3, 3] -= np.asarray(spec.base_pos)
     assert np.allclose(np.asarray(obs["camera_extrinsics"]), expected, atol=1e-5)
+
+
+def test_wrist_camera_rides_on_the_flange_and_looks_down(rollout):
+    core, obs = rollout["core"], rollout["first"]
+    cams = np.asarray(obs["wrist_camera_extrinsics"])                 # camera -> base, OpenCV axes
+    assert (cams[:, 2, 2] < -0.9).all(), cams[:, :3, 2]               # optical axis (z) points down
+    # 0.05 m along the flange's x from the flange origin, as LIBERO's robot0_eye_in_hand
+    state = rollout["state0"]
+    flange = core.index.body["panda/right_hand"]
+    pos = np.asarray(state.data.xpos)[:, flange] - np.asarray(core.spec.base_pos)
+    rot = np.asarray(state.data.xmat)[:, flange]
+    assert np.allclose(cams[:, :3, 3], pos + rot[:, :, 0] * 0.05, atol=1e-5)
+    # it sees the floor ~0.3 m below, nearer than anything the agentview camera sees
+    wrist, agent = np.asarray(obs["wrist_depth"]), np.asarray(obs["depth"])
+    assert 0.1 < np.median(wrist) < 0.45 < np.median(agent), (np.median(wrist), np.median(agent))
+    assert obs["wrist_image"].shape == obs["image"].shape
 
 
 def test_libero_action_map_matches_the_bridge():

@@ -34,7 +34,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from geovla_jax.shared import compiling
+from geovla_jax.shared import compiling, geometry
 from geovla_jax.sim import (action_frames, arenas, camera, fixtures, initial_state, layout, osc, panda, predicates,
                             scene, suites, variations)
 
@@ -273,8 +273,15 @@ class Core:
             active = data.eq_active[idx.art_eq]
             nearest = jnp.argmin(dist)
             new = jnp.where(active.any(), active,
-                            jax.nn.one_hot(nearest, len(ab), dtype=bool) & (dist[nearest] < GRASP_RADIUS))
-            data = data.replace(eq_active=data.eq_active.at[idx.art_eq].set(new & close))
+                            jax.nn.one_hot(nearest, len(ab), dtype=bool) & (dist[nearest] < GRASP_RADIUS)) & close
+            # The connect holds the handle where it is relative to the gripper when it switches on (the
+            # site closes a little in front of it): write that anchor now, so nothing jumps.
+            g = idx.hand_body
+            anchor = jnp.einsum("ji,kj->ki", data.xmat[g], handles - data.xpos[g])        # [A, 3] gripper frame
+            rows = fields.eq_data[idx.art_eq]
+            rows = jnp.where((new & ~active)[:, None], rows.at[:, 0:3].set(anchor), rows)
+            fields = fields.replace(eq_data=fields.eq_data.at[idx.art_eq].set(rows))
+            data = data.replace(eq_active=data.eq_active.at[idx.art_eq].set(new))
         mw = self.world_model(fields)
         cfg = osc.OscConfig(substeps=self.substeps)
         data, ctl = osc.control_step(mw, data, ctl, action_frames.libero_action(a, site_rot), idx=idx.robot, cfg=cfg)
@@ -386,6 +393,41 @@ class Core:
         return compiling.jit(observe)
 
     @functools.cached_property
+    def wrist_observe_fn(self):
+        """The Panda's eye-in-hand camera (LIBERO's robot0_eye_in_hand: on the flange, fovy 75), as
+        wrist_image, wrist_depth, wrist_camera_intrinsics, wrist_camera_extrinsics (camera -> base), the
+        LIBERO bridge's field names."""
+        if not self.is_panda:
+            raise ValueError(f"scene {self.spec.name}: the eye-in-hand camera needs robot='panda'")
+        arena = scene_arena(self.spec)
+        h, w = self.cam.height, self.cam.width
+        K = geometry.intrinsics_from_fov(w, h, arena.wrist_fovy)
+        flange = self.index.body[panda.PREFIX + "right_hand"]
+        fingers = ("leftfinger", "rightfinger", "leftpad", "rightpad")
+        hidden = np.array([g for name, g in self.index.geom.items() if name and name.startswith(panda.PREFIX)
+                           and not name[len(panda.PREFIX):].startswith(fingers)], int)
+        mount = np.eye(4, dtype=np.float32)
+        q = arena.wrist_quat
+        mount[:3, :3] = np.asarray(mujoco_quat_mat(q)) @ np.diag([1.0, -1.0, -1.0])   # MuJoCo -> OpenCV axes
+        mount[:3, 3] = arena.wrist_pos
+
+        def observe(state: EnvState):
+            d, fields = state.data, state.model
+            body = jnp.zeros((d.xpos.shape[0], 4, 4), jnp.float32).at[:, 3, 3].set(1.0)
+            body = body.at[:, :3, :3].set(d.xmat[:, flange]).at[:, :3, 3].set(d.xpos[:, flange])
+            cams = body @ jnp.asarray(mount)
+            geom_size = jax.vmap(lambda s: self.mx.geom_size.at[self.resizable].set(s))(fields.geom_size)
+            rgba = jax.vmap(self.lit_rgba)(d, fields.geom_rgba)
+            # The camera sits inside our wrist capsule and just outside our hand box (primitives around
+            # robosuite's narrower meshes), so it sees only the fingers of the robot: the rest is not drawn.
+            rgba = rgba.at[:, hidden, 3].set(0.0)
+            image, depth = camera.render_batch(self.mx, d, K, cams, h, w, geom_size=geom_size, geom_rgba=rgba)
+            n = image.shape[0]
+            return dict(wrist_image=image, wrist_depth=depth, wrist_camera_intrinsics=jnp.broadcast_to(K, (n, 3, 3)),
+                        wrist_camera_extrinsics=jnp.asarray(self.base_from_scene) @ cams)
+        return compiling.jit(observe)
+
+    @functools.cached_property
     def success_fn(self):
         def one(data, task):
             return predicates.all_goals_hold(task, data, self.index, self.arts)
@@ -396,13 +438,23 @@ def default_substeps(robot: str) -> int:
     return osc.SUBSTEPS if robot == "panda" else SUBSTEPS
 
 
+def mujoco_quat_mat(quat) -> np.ndarray:
+    mat = np.zeros(9)
+    mujoco.mju_quat2Mat(mat, np.asarray(quat, np.float64))
+    return mat.reshape(3, 3)
+
+
+def scene_arena(spec: scene.SceneSpec) -> arenas.Arena:
+    """LIBERO's base and cameras for the scene's problem type."""
+    return arenas.arena_of({t.record.get("problem", "") for t in suites.scenes()[spec.name]}.pop())
+
+
 def agentview(spec: scene.SceneSpec) -> dict:
     """The third-person camera of a scene: LIBERO's agentview of its problem type for the Panda (arenas.py);
     the kitchen's for every hand scene."""
     if spec.robot != "panda":
         return AGENTVIEW
-    problem = {t.record.get("problem", "") for t in suites.scenes()[spec.name]}.pop()
-    a = arenas.arena_of(problem)
+    a = scene_arena(spec)
     return dict(eye=a.agentview_pos, target=a.agentview_target, fovy_deg=a.agentview_fovy)
 
 
@@ -429,9 +481,13 @@ def get_core(scene_name: str, image_size: int = 224, substeps: int | None = None
 class Env:
     """One suite over its scenes' cores; tasks and initial states are chosen per world at reset."""
 
-    def __init__(self, suite: str, image_size: int = 224, substeps: int | None = None, robot: str = "hand"):
+    def __init__(self, suite: str, image_size: int = 224, substeps: int | None = None, robot: str = "hand",
+                 wrist_camera: bool = False):
         if robot not in scene.ROBOTS:
             raise ValueError(f"Env robot must be one of {scene.ROBOTS}, got {robot!r}")
+        if wrist_camera and robot != "panda":
+            raise ValueError("Env wrist_camera=True needs robot='panda' (the hand has no eye-in-hand camera)")
+        self.wrist_camera = wrist_camera
         self.suite = suite
         self.tasks = suites.get_suite(suite)
         self.robot = robot
@@ -513,11 +569,16 @@ class Env:
         return self.core_of(state.scene).step_fn(state, jnp.asarray(action, jnp.float32))
 
     def observe(self, state: EnvState) -> dict:
-        return self.core_of(state.scene).observe_fn(state)
+        core = self.core_of(state.scene)
+        obs = core.observe_fn(state)
+        if self.wrist_camera:
+            obs.update(core.wrist_observe_fn(state))
+        return obs
 
     def success(self, state: EnvState):
         return self.core_of(state.scene).success_fn(state)
 
 
-def make_env(suite: str, image_size: int = 224, substeps: int | None = None, robot: str = "hand") -> Env:
-    return Env(suite, image_size, substeps, robot)
+def make_env(suite: str, image_size: int = 224, substeps: int | None = None, robot: str = "hand",
+             wrist_camera: bool = False) -> Env:
+    return Env(suite, image_size, substeps, robot, wrist_camera)

@@ -83,6 +83,9 @@ def _rotate(v, axis, angle):
 PANDA_GAIN = 2.5
 PANDA_WAIT = 10
 PANDA_ROLL = np.pi
+HANDLE_STANDOFF = 0.022    # m in front of a handle where the Panda's grip site closes (pads clear the face)
+HAND_CLEARANCE = 0.025     # m: an object may reach this far above the Panda's grip site before it meets the
+                           # hand box (0.031 m above the site), so tall objects are grasped near their top
 
 
 def _world_action(core: Core, data, task, es, noise_scale):
@@ -115,7 +118,22 @@ def _world_action(core: Core, data, task, es, noise_scale):
     sbody = jnp.asarray(idx.slot_body)[k]
     obj_pos, obj_mat = data.xpos[sbody], data.xmat[sbody]
     held = predicates.held(data, idx, task)[k]
-    grasp = obj_pos + obj_mat @ task.slot_grasp[k] + es.offset
+    grasp_local = task.slot_grasp[k]
+    if is_panda:
+        top = jnp.max(task.slot_pos[k, :, 2] + task.slot_size[k, :, 2])
+        grasp_local = grasp_local.at[2].set(jnp.maximum(grasp_local[2], top - HAND_CLEARANCE))
+    grasp = obj_pos + obj_mat @ grasp_local + es.offset
+    rim = task.slot_rim[k]
+    use_rim = jnp.array(False)
+    rim_yaw = jnp.array(0.0)
+    if is_panda:   # a walled object (a bowl is wider than the fingers open): straddle the wall nearest the base
+        walls = jnp.array([[1.0, 0, 0], [-1.0, 0, 0], [0, 1.0, 0], [0, -1.0, 0]])
+        points = obj_pos + (walls * jnp.stack([rim[0], rim[0], rim[1], rim[1]])[:, None]) @ obj_mat.T
+        w = jnp.argmin(jnp.linalg.norm(points[:, :2] - jnp.asarray(core.spec.base_pos[:2]), axis=-1))
+        normal = obj_mat @ walls[w]
+        use_rim = rim[0] > 0
+        grasp = jnp.where(use_rim, points[w] + obj_mat[:, 2] * task.slot_grasp[k][2] + es.offset, grasp)
+        rim_yaw = jnp.arctan2(normal[1], normal[0])        # the fingers close along the wall's normal
 
     # --- its destination: on an object, or a region of a body (table: the world body)
     b = task.goal_obj[g]
@@ -127,7 +145,7 @@ def _world_action(core: Core, data, task, es, noise_scale):
                             jnp.stack([task.goal_place[g, 0], 0.0, task.obj_top[b]]), task.goal_place[g])
     dest = data.xpos[dbody] + d_mat @ place_local
     # Hand relative to the object's origin: as held, or (once released) where its grasp point is.
-    carry = jnp.where(held, ee - obj_pos, obj_mat @ task.slot_grasp[k])
+    carry = jnp.where(held, ee - obj_pos, obj_mat @ grasp_local)
     place = dest + carry + jnp.array([0.0, 0.0, DROP])
     front = d_mat @ jnp.array([0.0, -1.0, 0.0])
     pre = jnp.where(task.goal_front[g], place + FRONT_CLEAR * front, place + jnp.array([0.0, 0.0, HOVER]))
@@ -154,14 +172,21 @@ def _world_action(core: Core, data, task, es, noise_scale):
     turn = jnp.clip(turn, -0.06 / radius, 0.06 / radius)
     hinge_wp = anchor + _rotate(handle - anchor, axis, turn)
     manip_wp = jnp.where(art.slide, slide_wp, hinge_wp)
+    if is_panda:
+        # The Panda's fingers collide: reach a handle from HANDLE_STANDOFF in front of it (the connect that
+        # holds it keeps that offset, env.py), and move the site by where the handle should go next.
+        handle_reach = handle + HANDLE_STANDOFF * (owner_mat @ jnp.array([0.0, -1.0, 0.0]))
+        manip_wp = ee + (manip_wp - handle)
+    else:
+        handle_reach = handle
     manip_done = jnp.where(opening, aq > art.open_above, aq < art.closed_below)
     art_held = data.eq_active[art.eq] if len(idx.art_eq) else jnp.array(False)
 
     # --- waypoints per phase
-    target = jnp.where(is_pick, grasp, handle)
+    target = jnp.where(is_pick, grasp, handle_reach)
     above = lambda p, z: jnp.concatenate([p[:2], z[None]])  # noqa: E731
     lift = above(ee, travel)
-    retreat = jnp.where(is_pick, pre, handle + jnp.array([0.0, 0.0, 0.06]))
+    retreat = jnp.where(is_pick, pre, handle_reach + jnp.array([0.0, 0.0, 0.06]))
     stay = lambda p: jnp.where(is_pick, p, ee)  # noqa: E731  (phases 4-6 are pick-and-place only)
     wps = jnp.stack([above(target, travel), target, target, jnp.where(is_pick, lift, manip_wp),
                      stay(above(pre, travel)), stay(pre), stay(place), jnp.where(is_pick, place, ee), retreat, lift])
@@ -173,7 +198,12 @@ def _world_action(core: Core, data, task, es, noise_scale):
     # --- orientation: fingers across the object / handle, then the object turned to its destination
     obj_yaw = _yaw(obj_mat)
     grip_yaw = jnp.where(is_pick, obj_yaw, _yaw(owner_mat))
-    grip_goal = ee_rpy[2] + _wrap(grip_yaw - ee_rpy[2], np.pi / 2)
+    # With the Panda, a drawer's handle is taken with the fingers closing along the drawer's front (both pads
+    # in front of it), a walled object's with them closing across its wall.
+    along_front = ~is_pick & art.slide & is_panda
+    grip_goal = ee_rpy[2] + jnp.where(is_pick & use_rim, _wrap(rim_yaw - ee_rpy[2], np.pi),
+                                      jnp.where(along_front, _wrap(grip_yaw - ee_rpy[2], np.pi),
+                                                _wrap(grip_yaw - ee_rpy[2], np.pi / 2)))
     d_yaw = _yaw(d_mat)
     align_goal = ee_rpy[2] + _wrap(d_yaw - obj_yaw, np.pi)
     carrying = is_pick & (es.phase >= 3) & (es.phase <= 6)

@@ -50,6 +50,8 @@ class ObjectModel:
     grasp: tuple                # the hand's grasp point in the body frame
     top: float                  # height of the surface an object put On this one rests on
     regions: dict = dataclasses.field(default_factory=dict)
+    rim: tuple = (0.0, 0.0)     # walled objects: (x, y) of the walls' mid-planes, where the Panda's fingers
+                                # straddle a wall (a bowl is wider than they open); (0, 0): grasp at `grasp`
 
     @property
     def height(self) -> float:
@@ -79,12 +81,12 @@ def _walled(length, width, height, rgba, floor=0.004, wall=0.005, wall_rgba=None
              Part((hx - 2 * wall, wall, hz), (0, hy - wall, hz), wall_rgba),
              Part((hx - 2 * wall, wall, hz), (0, -hy + wall, hz), wall_rgba)) + tuple(extra)
     inner = Region(centre=(0, 0, 2 * floor + hz), half=(hx - 2 * wall, hy - 2 * wall, hz))
-    return parts, inner
+    return parts, inner, (hx - wall, hy - wall)
 
 
 def bowl(diameter, height, rgba, wall_rgba=None):
-    parts, inner = _walled(diameter, diameter, height, rgba, wall_rgba=wall_rgba)
-    return ObjectModel(parts, grasp=(0, 0, 0.6 * height), top=2 * 0.004)
+    parts, inner, rim = _walled(diameter, diameter, height, rgba, wall_rgba=wall_rgba)
+    return ObjectModel(parts, grasp=(0, 0, 0.6 * height), top=2 * 0.004, rim=rim)
 
 
 def solid(length, width, height, rgba, band=None, lid=None, cap=None, label_at=0.5):
@@ -126,8 +128,8 @@ def book(rgba):
 
 
 def _container(length, width, height, rgba, wall_rgba=None):
-    parts, inner = _walled(length, width, height, rgba, floor=0.005, wall=0.006, wall_rgba=wall_rgba)
-    return ObjectModel(parts, grasp=(0, 0, 0.6 * height), top=0.01, regions={"contain_region": inner})
+    parts, inner, rim = _walled(length, width, height, rgba, floor=0.005, wall=0.006, wall_rgba=wall_rgba)
+    return ObjectModel(parts, grasp=(0, 0, 0.6 * height), top=0.01, regions={"contain_region": inner}, rim=rim)
 
 
 RED, WHITE, SILVER, BLACK = _rgb(0.78, 0.12, 0.09), _rgb(0.95, 0.94, 0.9), _rgb(0.74, 0.75, 0.77), _rgb(0.08, 0.08, 0.08)

@@ -137,7 +137,10 @@ def _gripper(parent, p, rgba_hand=WHITE):
         _inertial(finger, (0, 0, 0.05), 0.1, (0.01, 0.01, 0.005))
         ET.SubElement(finger, "joint", dict(name=f"{p}{FINGER_JOINTS[k]}", type="slide", axis="0 1 0",
                                             range=_fmt((lo, hi)), damping="100", armature="1", frictionloss="1"))
-        _prim(finger, f"{p}{side}finger", "box", (0, sign * 0.0132, 0.027), (0.0105, 0.0132, 0.027), GREY, VISUAL)
+        # robosuite's finger meshes collide too (condim 4: torsional friction, so a part held by its edge
+        # does not swing about the pads); here a box around each finger.
+        _prim(finger, f"{p}{side}finger", "box", (0, sign * 0.0132, 0.027), (0.0105, 0.0132, 0.027), GREY, GRIPPER,
+              friction="1 0.005 0.0001", condim="4", solref="0.02 1")
         tip = ET.SubElement(finger, "body", dict(name=f"{p}{side}finger_tip", pos=_fmt((0, sign * 0.0085, 0.056))))
         _inertial(tip, (0, 0, 0), 0.01, (0.01, 0.01, 0.01))
         _prim(tip, f"{p}{side}pad", "box", (0, -sign * 0.005, -0.015), (0.008, 0.004, 0.008), DARK, GRIPPER,

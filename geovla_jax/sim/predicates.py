@@ -29,7 +29,7 @@ def object_body(index, task, o):
                      jnp.asarray(index.object_body)[o])
 
 
-HOLD_REACH = (0.03, 0.03, 0.04)   # m: a held object's grasp point lies this close to the Panda's grip site
+HOLD_MARGIN = 0.015               # m around an object's box within which the Panda's grip site may hold it
 SQUEEZE = 0.002                   # m the finger servos' targets lie past the fingers when they press on something
 EMPTY_GAP = 0.004                 # m: fingers closer than this hold nothing
 
@@ -38,19 +38,22 @@ def held(d, index, task):
     """[F] whether each slot object is held: welded to the hand, or (Panda) squeezed between the fingers.
 
     The Panda holds by friction, so held is a state test: both finger servos pushing past the fingers'
-    positions (blocked by something), the fingers not closed on air, and the object's grasp point between
-    them, within HOLD_REACH of the grip site in the site's frame."""
+    positions (blocked by something), the fingers not closed on air, and the grip site inside the
+    object's box (its footprint and height, HOLD_MARGIN around them; a rim grasp's site is on a wall)."""
     rob = index.robot
     if rob is None:
         return d.eq_active[jnp.asarray(index.slot_eq)]
     q = d.qpos[jnp.asarray(rob.finger_qpos)]
     target = d.ctrl[jnp.asarray(rob.finger_act)]
     squeezing = (q[0] - target[0] > SQUEEZE) & (target[1] - q[1] > SQUEEZE) & (q[0] - q[1] > EMPTY_GAP)
-    site, rot = d.site_xpos[rob.site], d.site_xmat[rob.site].reshape(3, 3)
+    site = d.site_xpos[rob.site]
     sb = jnp.asarray(index.slot_body)
-    grasp = d.xpos[sb] + jnp.einsum("kij,kj->ki", d.xmat[sb], task.slot_grasp)
-    local = jnp.abs((grasp - site) @ rot)
-    return squeezing & jnp.all(local < jnp.asarray(HOLD_REACH), axis=-1)
+    local = jnp.einsum("kji,kj->ki", d.xmat[sb], site - d.xpos[sb])          # site in each object's frame
+    half = task.slot_size[:, 0, :2]                                          # part 0: the footprint
+    top = jnp.max(task.slot_pos[..., 2] + task.slot_size[..., 2], axis=-1)
+    inside = (jnp.all(jnp.abs(local[:, :2]) < half + HOLD_MARGIN, axis=-1)
+              & (local[:, 2] > -HOLD_MARGIN) & (local[:, 2] < top + HOLD_MARGIN))
+    return squeezing & inside
 
 
 def goal_holds(g, task, d, index, arts):

@@ -112,7 +112,7 @@ def apply(tables: layout.TaskTables, tasks, spec, variation) -> None:
             tables.cam_yaw[t] = CAMERA_LEVELS[level]
         elif kind == "scale":
             s = SCALE_LEVELS[level]
-            for name in ("slot_size", "slot_pos", "slot_grasp", "slot_ipos"):
+            for name in ("slot_size", "slot_pos", "slot_grasp", "slot_ipos", "slot_rim"):
                 getattr(tables, name)[t, 0] *= s
             tables.slot_grip[t, 0] = min(tables.slot_grip[t, 0] * s, 0.04)
             tables.obj_top[t, tables.slot_obj[t, 0]] *= s

@@ -34,9 +34,9 @@ BEGIN, END = "<!-- expert tables -->", "<!-- /expert tables -->"
 
 
 def run_suite(suite: str, inits: int = suites.NUM_INITS, batch: int = 50, seed: int = 0, task_ids=None,
-              image_size: int = 32, done: dict | None = None, on_task=None) -> dict:
+              image_size: int = 32, done: dict | None = None, on_task=None, robot: str = "hand") -> dict:
     """{task id: row} for the tasks of `suite` (rows of `done` are kept, not rerun)."""
-    env = sim_env.make_env(suite, image_size=image_size)
+    env = sim_env.make_env(suite, image_size=image_size, robot=robot)
     tasks = list(range(len(env.tasks))) if task_ids is None else list(task_ids)
     rows = dict(done or {})
     todo = [t for t in tasks if t not in rows]
@@ -117,6 +117,7 @@ def main(argv=None):
     p.add_argument("--batch", type=int, default=50, help="worlds stepped together")
     p.add_argument("--tasks", default="", help="comma-separated task ids (default: all)")
     p.add_argument("--seed", type=int, default=0, help="expert-noise seed")
+    p.add_argument("--robot", default="hand", choices=("hand", "panda"), help="the robot the expert drives")
     p.add_argument("--out", default=os.path.join("runs", "expert"))
     p.add_argument("--readme", default="", help="rewrite this README's expert tables from --reports, run nothing")
     p.add_argument("--reports", default=REPORTS, help="folder of the full <suite>.json reports for --readme")
@@ -132,6 +133,8 @@ def main(argv=None):
     os.makedirs(args.out, exist_ok=True)
     path = os.path.join(args.out, f"{args.suite}.json")
     settings = dict(suite=args.suite, inits=args.inits, seed=args.seed, batch=args.batch)
+    if args.robot != "hand":                 # hand reports keep their settings (and so their resume key)
+        settings["robot"] = args.robot
     done, before = {}, 0.0
     if os.path.exists(path):
         with open(path) as f:
@@ -152,7 +155,8 @@ def main(argv=None):
         print(f"{args.suite}[{row['task_id']}] {row['successes']}/{row['episodes']} {row['instruction']}"
               f"{'  failed inits ' + str(row['failed_inits']) if row['failed_inits'] else ''}", flush=True)
 
-    rows = run_suite(args.suite, args.inits, args.batch, args.seed, task_ids, done=done, on_task=on_task)
+    rows = run_suite(args.suite, args.inits, args.batch, args.seed, task_ids, done=done, on_task=on_task,
+                     robot=args.robot)
     save(rows)
     text = table(args.suite, rows)
     with open(os.path.join(args.out, f"{args.suite}.md"), "w") as f:

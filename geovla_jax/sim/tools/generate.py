@@ -40,13 +40,14 @@ def episodes_from_rollout(env, out, task_ids, init_ids):
 
 
 def expert_episodes(suite: str, episodes_per_task: int, *, image_size: int = 224, batch: int = 8, seed: int = 0,
-                    task_ids=None, variation=None, progress: bool = True, counts: dict | None = None, env=None):
+                    task_ids=None, variation=None, progress: bool = True, counts: dict | None = None, env=None,
+                    robot: str = "hand"):
     """Roll out the expert on every (task, episode) in batches; yields the successful episodes as dicts.
 
     `counts` (optional) is updated with how many were attempted and kept. The dicts are what
     `rlds_writer.write_rlds_dataset` and `data.in_memory.EpisodeSource` read.
     """
-    env = env or sim_env.make_env(suite, image_size=image_size)
+    env = env or sim_env.make_env(suite, image_size=image_size, robot=robot)
     tasks = range(len(env.tasks)) if task_ids is None else task_ids
     pairs = suites.episode_pairs(tasks, episodes_per_task)
     if not pairs:
@@ -75,11 +76,14 @@ def expert_episodes(suite: str, episodes_per_task: int, *, image_size: int = 224
 
 def generate(suite: str, episodes_per_task: int, out_dir: str, *, name: str | None = None,
              image_size: int = 224, batch: int = 8, seed: int = 0, task_ids=None, image_encoding: str = "jpeg",
-             variation=None, progress: bool = True) -> dict:
-    """Roll out the expert on every (task, episode) and write the successes; returns counts and the path."""
+             variation=None, progress: bool = True, robot: str = "hand") -> dict:
+    """Roll out the expert on every (task, episode) and write the successes; returns counts and the path.
+    Actions are ours with either robot (with the Panda they map exactly onto LIBERO's OSC_POSE actions,
+    sim/action_frames.py), so its demos train the same policy head as LIBERO's re-rendered ones."""
     counts = {"attempted": 0, "written": 0}
     stream = expert_episodes(suite, episodes_per_task, image_size=image_size, batch=batch, seed=seed,
-                             task_ids=task_ids, variation=variation, progress=progress, counts=counts)
+                             task_ids=task_ids, variation=variation, progress=progress, counts=counts,
+                             robot=robot)
     path = rlds_writer.write_rlds_dataset(
         stream, data_dir=out_dir, name=name or suite, image_shape=(image_size, image_size, 3),
         depth_shape=(image_size, image_size), image_encoding=image_encoding,
@@ -97,6 +101,7 @@ flags.DEFINE_integer("batch", 8, "Worlds stepped together.")
 flags.DEFINE_integer("seed", 0, "Expert-noise seed.")
 flags.DEFINE_enum("image_encoding", "jpeg", ["jpeg", "png"], "Image encoding in the dataset.")
 flags.DEFINE_list("tasks", None, "Optional subset of task indices.")
+flags.DEFINE_enum("robot", "hand", ["hand", "panda"], "The Cartesian hand, or LIBERO's Panda under OSC_POSE.")
 
 
 def main(argv):
@@ -106,7 +111,7 @@ def main(argv):
     task_ids = None if FLAGS.tasks is None else [int(t) for t in FLAGS.tasks]
     result = generate(FLAGS.suite, FLAGS.episodes_per_task, FLAGS.out, name=FLAGS.name,
                       image_size=FLAGS.image_size, batch=FLAGS.batch, seed=FLAGS.seed, task_ids=task_ids,
-                      image_encoding=FLAGS.image_encoding)
+                      image_encoding=FLAGS.image_encoding, robot=FLAGS.robot)
     print(f"wrote {result['written']} of {result['attempted']} episodes to {result['path']}")
 
 
