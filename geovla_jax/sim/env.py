@@ -243,15 +243,17 @@ class Core:
         return compiling.jit(reset)
 
     # ---- step ----
+    def handle_points(self, data):
+        """World positions [A, 3] of the articulations' grasp points (drawer / door handles, the knob's tip)."""
+        ab = self.index.art_body
+        return data.xpos[ab] + jnp.einsum("kij,kj->ki", data.xmat[ab], jnp.asarray(self.arts.handle))
+
     def grasp_points(self, data, task):
         """World grasp points [F + A, 3] (slot objects, then handles) and which are live [F + A]."""
-        idx = self.index
-        sb = idx.slot_body
+        sb = self.index.slot_body
         slots = data.xpos[sb] + jnp.einsum("kij,kj->ki", data.xmat[sb], task.slot_grasp)
-        ab = idx.art_body
-        handles = data.xpos[ab] + jnp.einsum("kij,kj->ki", data.xmat[ab], jnp.asarray(self.arts.handle))
-        live = jnp.concatenate([task.slot_obj >= 0, jnp.ones(len(ab), bool)])
-        return jnp.concatenate([slots, handles], 0), live
+        live = jnp.concatenate([task.slot_obj >= 0, jnp.ones(len(self.index.art_body), bool)])
+        return jnp.concatenate([slots, self.handle_points(data)], 0), live
 
     def grip_site(self, data):
         """The grasping point's world position [3] and rotation [3, 3]: the hand's origin (its joints'
@@ -268,7 +270,7 @@ class Core:
         close = a[6] > 0
         if len(idx.art_eq):
             ab = idx.art_body
-            handles = data.xpos[ab] + jnp.einsum("kij,kj->ki", data.xmat[ab], jnp.asarray(self.arts.handle))
+            handles = self.handle_points(data)
             dist = jnp.linalg.norm(handles - site_pos, axis=-1)
             active = data.eq_active[idx.art_eq]
             nearest = jnp.argmin(dist)

@@ -120,7 +120,7 @@ def _world_action(core: Core, data, task, es, noise_scale):
     held = predicates.held(data, idx, task)[k]
     grasp_local = task.slot_grasp[k]
     if is_panda:
-        top = jnp.max(task.slot_pos[k, :, 2] + task.slot_size[k, :, 2])
+        top = predicates.slot_tops(task)[k]
         grasp_local = grasp_local.at[2].set(jnp.maximum(grasp_local[2], top - HAND_CLEARANCE))
     grasp = obj_pos + obj_mat @ grasp_local + es.offset
     rim = task.slot_rim[k]

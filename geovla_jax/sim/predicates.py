@@ -34,6 +34,11 @@ SQUEEZE = 0.002                   # m the finger servos' targets lie past the fi
 EMPTY_GAP = 0.004                 # m: fingers closer than this hold nothing
 
 
+def slot_tops(task):
+    """[F] height of each slot object's highest box above its origin."""
+    return jnp.max(task.slot_pos[..., 2] + task.slot_size[..., 2], axis=-1)
+
+
 def held(d, index, task):
     """[F] whether each slot object is held: welded to the hand, or (Panda) squeezed between the fingers.
 
@@ -50,7 +55,7 @@ def held(d, index, task):
     sb = jnp.asarray(index.slot_body)
     local = jnp.einsum("kji,kj->ki", d.xmat[sb], site - d.xpos[sb])          # site in each object's frame
     half = task.slot_size[:, 0, :2]                                          # part 0: the footprint
-    top = jnp.max(task.slot_pos[..., 2] + task.slot_size[..., 2], axis=-1)
+    top = slot_tops(task)
     inside = (jnp.all(jnp.abs(local[:, :2]) < half + HOLD_MARGIN, axis=-1)
               & (local[:, 2] > -HOLD_MARGIN) & (local[:, 2] < top + HOLD_MARGIN))
     return squeezing & inside
