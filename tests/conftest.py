@@ -11,6 +11,14 @@ os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(tempfile.gettemp
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 
+# XLA's cheapest CPU backend settings for every program the tests (and the subprocesses they start)
+# compile: the slim train step's init + first step compile in 36 s instead of 77 s here, at ~2.5x the step's
+# run time, which a test's few steps never notice. Real runs keep XLA's defaults (nothing outside the tests
+# sets these). TensorFlow's XLA knows both flags, so its import does not abort on them.
+CHEAP_COMPILE_FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {CHEAP_COMPILE_FLAGS}".strip()
+
 import pytest  # noqa: E402
 
 

@@ -26,10 +26,8 @@ def cli_flags() -> list[str]:
 
 
 def fake_devices_cheap_compile(devices: int) -> str:
-    """XLA_FLAGS for a subprocess on `devices` fake CPU devices whose programs no other test compiles and
-    which runs a few steps: the environment's flags, XLA's cheapest backend settings (about 3x faster to compile
-    here, slower to run; every run such a test compares uses them) and the device count."""
+    """XLA_FLAGS for a subprocess on `devices` fake CPU devices: the environment's flags (conftest.py's cheap
+    compile settings among them) and the device count."""
     import os
 
-    cheap = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
-    return f"{os.environ.get('XLA_FLAGS', '')} {cheap} --xla_force_host_platform_device_count={devices}"
+    return f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={devices}".strip()
