@@ -64,7 +64,7 @@ def test_dropped_modalities_do_not_influence_their_features(tiny_batch, encoder)
 @pytest.mark.slow
 def test_tiny_geovla_overfits_one_batch(tiny_config, tiny_model, tiny_batch):
     model, params = tiny_model
-    opt = optax.adamw(1e-3, weight_decay=0.0)
+    opt = optax.adamw(3e-3, weight_decay=0.0)   # falls ~17x in 300 steps here (1e-3: ~9x)
     state = opt.init(params)
 
     @jax.jit
@@ -75,7 +75,7 @@ def test_tiny_geovla_overfits_one_batch(tiny_config, tiny_model, tiny_batch):
         return optax.apply_updates(params, updates), state, loss
 
     losses = []
-    for i in range(500):
+    for i in range(300):
         params, state, loss = step(params, state, jax.random.PRNGKey(i))
         losses.append(float(loss))
     first, last = np.mean(losses[:10]), np.mean(losses[-50:])

@@ -95,10 +95,14 @@ def test_consecutive_non_finite_steps_stop_training_with_a_checkpoint_and_a_clea
 
 @pytest.mark.slow
 def test_sigkill_at_random_points_then_resume_matches_an_uninterrupted_run(tmp_path, env, openvla_dir):
-    """With OpenVLA weights loaded at the start, as the paper run does."""
+    """With OpenVLA weights loaded at the start, as the paper run does. The uninterrupted reference runs
+    in this process (loop.train with train.py's config): the killed train.py runs must match it bit for bit."""
+    from geovla_jax.training import loop
     ref = tmp_path / "ref"
-    subprocess.run(_cmd(ref, checkpoint=openvla_dir), cwd=ROOT, env=env, check=True, capture_output=True,
-                   timeout=900)
+    config = slim_tiny_config()
+    config.train.steps, config.train.ckpt_every, config.train.log_every, config.train.max_to_keep = STEPS, 1, 1, 2
+    config.model.vlm.checkpoint = str(openvla_dir)
+    loop.train(config, str(ref), progress=False)
     rng = random.Random(0)
     run = tmp_path / "killed"
     kills = 0
