@@ -88,6 +88,60 @@ HAND_CLEARANCE = 0.025     # m: an object may reach this far above the Panda's g
                            # hand box (0.031 m above the site), so tall objects are grasped near their top
 
 
+HAND_HALF = (0.102, 0.0315)  # m: the Panda hand box's half extents along / across the fingers' travel (panda.py)
+# _rim_wall lays that box's length along the wall, not along the travel (the hand's true footprint): on 12
+# bowl episodes of libero_goal the true footprint chose walls that failed more often (8/12 against 11/12).
+HAND_FLOOR = 0.031          # m from the grip site up to the hand box's bottom (pointing down)
+FINGER_SPAN = (0.04, 0.066)  # m from the grip site along the travel: the open fingers' inner and outer faces
+FINGER_HALF = 0.0105        # m: a finger's half width across the travel
+FINGER_DEPTH = 0.0094       # m the fingertips reach below the grip site
+RIM_CLEAR = 0.03            # m of clearance around the hand that counts as free
+
+
+def _rim_wall(core: Core, data, task, k, points, normals, site_z):
+    """Which of a walled object's four walls the Panda takes: the one nearest the base among those with
+    RIM_CLEAR of room (a hand-sized strip along the wall, centred on it, from things that reach above the hand's
+    bottom; the open fingers, on both sides of the wall, from things that reach above their tips); failing
+    that, the one with the most room."""
+    idx, X = core.index, len(core.spec.fixtures)
+    bodies = jnp.concatenate([jnp.asarray(idx.fixture_body, jnp.int32).reshape(-1),
+                              jnp.stack([predicates.object_body(idx, task, o) for o in range(task.obj_slot.shape[0])])])
+    pos, mat = data.xpos[bodies], data.xmat[bodies]
+    there = (task.ent_kind != layout.PLACE_ABSENT) & (jnp.arange(bodies.shape[0]) != X + task.slot_obj[k])
+    top = pos[:, 2] + task.ent_height
+
+    def room(along, across, floor):  # clearance from what reaches `floor` of points `along` the normal x `across`
+        tangents = jnp.stack([-normals[:, 1], normals[:, 0]], -1)                     # [4, 2]
+        samples = (points[:, None, None, :2] + along[None, :, None, None] * normals[:, None, None, :2]
+                   + across[None, None, :, None] * tangents[:, None, None]).reshape(4, -1, 2)
+        local = jnp.einsum("wsei,eij->wsej", samples[:, :, None] - pos[None, None, :, :2], mat[:, :2, :2])
+        gap = jnp.linalg.norm(jnp.maximum(jnp.abs(local) - task.ent_half[None, None], 0.0), axis=-1)
+        return jnp.min(jnp.where((there & (top > floor))[None, None], gap, jnp.inf), axis=(1, 2))   # [4]
+
+    hand = room(jnp.array([-HAND_HALF[1], HAND_HALF[1]]), jnp.linspace(-HAND_HALF[0], HAND_HALF[0], 5),
+                site_z + HAND_FLOOR - 0.01)
+    fingers = room(jnp.array([-FINGER_SPAN[1], -FINGER_SPAN[0], FINGER_SPAN[0], FINGER_SPAN[1]]),
+                   jnp.array([-FINGER_HALF, FINGER_HALF]), site_z - FINGER_DEPTH)
+    clear = jnp.minimum(hand, fingers)
+    base = jnp.linalg.norm(points[:, :2] - jnp.asarray(core.spec.base_pos[:2]), axis=-1)
+    return jnp.argmax(10 * jnp.minimum(clear, RIM_CLEAR) - base)
+
+
+WRIST_SOFT_LIMIT = 2.6      # rad: joint 7 (range +-2.897) is kept inside this when a turn has a choice
+
+
+def _turn(delta, period, q7):
+    """A yaw turn equivalent to `delta` modulo `period`: the smallest that leaves the Panda's last joint inside
+    WRIST_SOFT_LIMIT (pointing down, a turn of the grip site by +d about the world z moves joint 7 by about -d),
+    so a grasp or a carried object's alignment never drives the wrist into its stop. q7=None: the smallest."""
+    delta = _wrap(delta, period)
+    if q7 is None:
+        return delta
+    options = jnp.stack([delta, delta - period, delta + period])
+    cost = jnp.abs(options) + 10.0 * jnp.maximum(jnp.abs(q7 - options) - WRIST_SOFT_LIMIT, 0.0)
+    return options[jnp.argmin(cost)]
+
+
 def _world_action(core: Core, data, task, es, noise_scale):
     idx, arts = core.index, core.arts
     q = data.qpos
@@ -126,10 +180,10 @@ def _world_action(core: Core, data, task, es, noise_scale):
     rim = task.slot_rim[k]
     use_rim = jnp.array(False)
     rim_yaw = jnp.array(0.0)
-    if is_panda:   # a walled object (a bowl is wider than the fingers open): straddle the wall nearest the base
+    if is_panda:   # a walled object (a bowl is wider than the fingers open): straddle one of its walls
         walls = jnp.array([[1.0, 0, 0], [-1.0, 0, 0], [0, 1.0, 0], [0, -1.0, 0]])
         points = obj_pos + (walls * jnp.stack([rim[0], rim[0], rim[1], rim[1]])[:, None]) @ obj_mat.T
-        w = jnp.argmin(jnp.linalg.norm(points[:, :2] - jnp.asarray(core.spec.base_pos[:2]), axis=-1))
+        w = _rim_wall(core, data, task, k, points, walls @ obj_mat.T, grasp[2])
         normal = obj_mat @ walls[w]
         use_rim = rim[0] > 0
         grasp = jnp.where(use_rim, points[w] + obj_mat[:, 2] * task.slot_grasp[k][2] + es.offset, grasp)
@@ -201,11 +255,21 @@ def _world_action(core: Core, data, task, es, noise_scale):
     # With the Panda, a drawer's handle is taken with the fingers closing along the drawer's front (both pads
     # in front of it), a walled object's with them closing across its wall.
     along_front = ~is_pick & art.slide & is_panda
-    grip_goal = ee_rpy[2] + jnp.where(is_pick & use_rim, _wrap(rim_yaw - ee_rpy[2], np.pi),
-                                      jnp.where(along_front, _wrap(grip_yaw - ee_rpy[2], np.pi),
-                                                _wrap(grip_yaw - ee_rpy[2], np.pi / 2)))
+    q7 = q[idx.robot.arm_qpos[6]] if is_panda else None
+    half = task.slot_size[k, 0, :2]
+    square = (jnp.abs(half[0] - half[1]) < 0.002) & is_panda
+    # The Panda's fingers travel along its grip site's x (in yaw): an oblong object is taken across its narrow
+    # side (the footprint's y: x is the long axis, objects.py), a square one either way; the hand's wider
+    # opening takes either side.
+    narrow = is_pick & is_panda & ~square
+    grip_goal = ee_rpy[2] + jnp.where(is_pick & use_rim, _turn(rim_yaw - ee_rpy[2], np.pi, q7),
+                                      jnp.where(along_front, _turn(grip_yaw - ee_rpy[2], np.pi, q7),
+                                                jnp.where(narrow, _turn(grip_yaw + np.pi / 2 - ee_rpy[2], np.pi, q7),
+                                                          _turn(grip_yaw - ee_rpy[2], np.pi / 2, q7))))
     d_yaw = _yaw(d_mat)
-    align_goal = ee_rpy[2] + _wrap(d_yaw - obj_yaw, np.pi)
+    # With the Panda, a square footprint (a bowl, a can) is aligned modulo a quarter turn (it looks the same),
+    # which keeps the wrist's turns short; the hand keeps its half-turn alignment (its reports were made so).
+    align_goal = ee_rpy[2] + jnp.where(square, _turn(d_yaw - obj_yaw, np.pi / 2, q7), _turn(d_yaw - obj_yaw, np.pi, q7))
     carrying = is_pick & (es.phase >= 3) & (es.phase <= 6)
     yaw_goal = jnp.where(es.phase <= 2, grip_goal + es.rot_bias[2], jnp.where(carrying, align_goal, ee_rpy[2]))
     rot_goal = jnp.stack([es.rot_bias[0] + (PANDA_ROLL if is_panda else 0.0), es.rot_bias[1], yaw_goal])
