@@ -20,7 +20,7 @@ from geovla_jax.training import loop
 from geovla_jax.shared.errors import CheckpointError
 from geovla_jax.checkpoints import openvla
 from openvla_checkpoint import expected_vlm_leaves, write_openvla_dir
-from tiny_slim import cli_flags, fake_devices_cheap_compile, slim_tiny_config
+from tiny_slim import cli_flags, fake_devices_flags, slim_tiny_config
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -146,7 +146,7 @@ def test_eight_device_fsdp_run_places_every_shard_from_the_file_then_finetunes(o
     """train.py on 8 fake CPU devices, every VLM param sharded (fsdp_min_bytes=1): the step-0 state, gathered
     from the 8 devices' shards, is the file's tensors; the resumed run then trains."""
     src, tensors = openvla_dir
-    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=fake_devices_cheap_compile(8),
+    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=fake_devices_flags(8),
                PYTHONPATH=os.pathsep.join([ROOT, os.path.join(ROOT, "tests")]))
     work = tmp_path / "fsdp8"
     base = [sys.executable, "train.py", "--config=configs/libero.py:tiny", *cli_flags(), f"--workdir={work}",

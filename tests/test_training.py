@@ -9,14 +9,14 @@ import sys
 import jax
 import numpy as np
 import pytest
-from tiny_slim import fake_devices_cheap_compile, slim_tiny_config
+from tiny_slim import fake_devices_flags, slim_tiny_config
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 WORKER = os.path.join(ROOT, "tests", "workers", "sharded_steps.py")
 
 
 def _env(devices):
-    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=fake_devices_cheap_compile(devices),
+    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=fake_devices_flags(devices),
                PYTHONPATH=os.pathsep.join([ROOT, os.path.join(ROOT, "tests")]))
     return env
 

@@ -25,7 +25,7 @@ def cli_flags() -> list[str]:
     return [f"--config.{k}={v}" for k, v in OVERRIDES.items()]
 
 
-def fake_devices_cheap_compile(devices: int) -> str:
+def fake_devices_flags(devices: int) -> str:
     """XLA_FLAGS for a subprocess on `devices` fake CPU devices: the environment's flags (conftest.py's cheap
     compile settings among them) and the device count."""
     import os

@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from geovla_jax.shared import compiling
-from geovla_jax.sim import action_frames, layout, per_scene, predicates
+from geovla_jax.sim import action_frames, layout, panda, per_scene, predicates
 from geovla_jax.sim.env import ACTION_SCALE, Core, EnvState
 
 WAIT = 3                   # control steps to hold while the gripper closes / opens
@@ -88,10 +88,11 @@ HAND_CLEARANCE = 0.025     # m: an object may reach this far above the Panda's g
                            # hand box (0.031 m above the site), so tall objects are grasped near their top
 
 
-HAND_HALF = (0.102, 0.0315)  # m: the Panda hand box's half extents along / across the fingers' travel (panda.py)
+HAND_HALF = panda.HAND_BOX_HALF[:2]   # m: the Panda hand box's half extents along / across the fingers' travel
 # _rim_wall lays that box's length along the wall, not along the travel (the hand's true footprint): on 12
 # bowl episodes of libero_goal the true footprint chose walls that failed more often (8/12 against 11/12).
-HAND_FLOOR = 0.031          # m from the grip site up to the hand box's bottom (pointing down)
+HAND_FLOOR = panda.GRIP_SITE_Z - panda.HAND_BOX_POS[2] - panda.HAND_BOX_HALF[2]   # m from the grip site up to
+                                                                                 # the hand box's bottom (0.031)
 FINGER_SPAN = (0.04, 0.066)  # m from the grip site along the travel: the open fingers' inner and outer faces
 FINGER_HALF = 0.0105        # m: a finger's half width across the travel
 FINGER_DEPTH = 0.0094       # m the fingertips reach below the grip site

@@ -100,6 +100,10 @@ LINKS = (
 )
 ARM_JOINTS = tuple(f"joint{i}" for i in range(1, 8))
 FINGER_JOINTS = ("finger_joint1", "finger_joint2")
+# The hand's collision box in the gripper body (robosuite's hand mesh bounds; long along the fingers' travel,
+# the body's x) and the grip site's offset along the hand's axis: the expert plans around them too.
+HAND_BOX_POS, HAND_BOX_HALF = (0.0017, 0.0, 0.02), (0.102, 0.0315, 0.046)
+GRIP_SITE_Z = 0.097
 
 
 def _fmt(values) -> str:
@@ -127,8 +131,8 @@ def _gripper(parent, p, rgba_hand=WHITE):
     """The PandaGripper under the flange body: hand, grip site, two sliding fingers with pad boxes."""
     hand = ET.SubElement(parent, "body", dict(name=f"{p}right_gripper", quat="0.707107 0 0 -0.707107"))
     _inertial(hand, (0, 0, 0.17), 0.3, (0.09, 0.07, 0.05), quat=(0.707107, 0.707107, 0, 0))
-    _prim(hand, f"{p}hand", "box", (0.0017, 0, 0.02), (0.102, 0.0315, 0.046), rgba_hand, GRIPPER)
-    eef = ET.SubElement(hand, "body", dict(name=f"{p}eef", pos="0 0 0.097"))
+    _prim(hand, f"{p}hand", "box", HAND_BOX_POS, HAND_BOX_HALF, rgba_hand, GRIPPER)
+    eef = ET.SubElement(hand, "body", dict(name=f"{p}eef", pos=_fmt((0, 0, GRIP_SITE_Z))))
     ET.SubElement(eef, "site", dict(name=f"{p}{SITE}", pos="0 0 0", size="0.01", rgba="1 0 0 0.5", group="1"))
     for k, (side, sign) in enumerate((("left", 1), ("right", -1))):
         lo, hi = FINGER_RANGE[k]
