@@ -49,6 +49,7 @@ class ExpertState:
     travel_z: jax.Array    # [N] base travel height
     offset: jax.Array      # [N, 3] grasp-point offset (noise)
     rot_bias: jax.Array    # [N, 3] roll/pitch/yaw wobble (noise)
+    release: jax.Array     # [N, 3] where the grip site let the object go (the Panda opens and backs off from there)
     key: jax.Array         # [N, 2] per-world rng
 
 
@@ -59,6 +60,7 @@ def init(rng, n: int, noise: float = 1.0) -> ExpertState:
         travel_z=0.22 + noise * jax.random.uniform(k1, (n,), maxval=0.03),
         offset=noise * jax.random.uniform(k2, (n, 3), minval=-0.003, maxval=0.003) * jnp.array([1, 1, 0.5]),
         rot_bias=noise * jax.random.uniform(k3, (n, 3), minval=-0.08, maxval=0.08),
+        release=jnp.zeros((n, 3)),
         key=jax.random.split(k4, n))
 
 
@@ -89,21 +91,23 @@ HAND_CLEARANCE = 0.025     # m: an object may reach this far above the Panda's g
 
 
 HAND_HALF = panda.HAND_BOX_HALF[:2]   # m: the Panda hand box's half extents along / across the fingers' travel
-# _rim_wall lays that box's length along the wall, not along the travel (the hand's true footprint): on 12
-# bowl episodes of libero_goal the true footprint chose walls that failed more often (8/12 against 11/12).
 HAND_FLOOR = panda.GRIP_SITE_Z - panda.HAND_BOX_POS[2] - panda.HAND_BOX_HALF[2]   # m from the grip site up to
                                                                                  # the hand box's bottom (0.031)
 FINGER_SPAN = (0.04, 0.066)  # m from the grip site along the travel: the open fingers' inner and outer faces
 FINGER_HALF = 0.0105        # m: a finger's half width across the travel
 FINGER_DEPTH = 0.0094       # m the fingertips reach below the grip site
 RIM_CLEAR = 0.03            # m of clearance around the hand that counts as free
+RIM_SLIDE = 5               # grasp points per wall, spread along it (the fingers stay 2 cm inside its ends)
+WALLS = np.array([[1.0, 0, 0], [-1.0, 0, 0], [0, 1.0, 0], [0, -1.0, 0]])   # +x, -x, +y, -y (objects.rim_walls)
 
 
-def _rim_wall(core: Core, data, task, k, points, normals, site_z):
-    """Which of a walled object's four walls the Panda takes: the one nearest the base among those with
-    RIM_CLEAR of room (a hand-sized strip along the wall, centred on it, from things that reach above the hand's
-    bottom; the open fingers, on both sides of the wall, from things that reach above their tips); failing
-    that, the one with the most room."""
+def _rim_grasp(core: Core, data, task, k, obj_pos, obj_mat, site_z):
+    """Where the Panda pinches a walled object: a point on one of its walls (of those its model allows), with
+    the fingers closing along that wall's normal. Candidates are RIM_SLIDE points along each wall; the one taken
+    is the nearest the base among those with RIM_CLEAR of room (the hand box, long along the fingers' travel, from
+    things that reach above its bottom; the open fingers, both sides of the wall, from things that reach above
+    their tips), failing that the one with the most room. Sliding along the wall lets the hand box pass beside a
+    tall neighbour (a wine bottle by a bowl) instead of giving that wall up. Returns (point [3], normal [3])."""
     idx, X = core.index, len(core.spec.fixtures)
     bodies = jnp.concatenate([jnp.asarray(idx.fixture_body, jnp.int32).reshape(-1),
                               jnp.stack([predicates.object_body(idx, task, o) for o in range(task.obj_slot.shape[0])])])
@@ -111,23 +115,37 @@ def _rim_wall(core: Core, data, task, k, points, normals, site_z):
     there = (task.ent_kind != layout.PLACE_ABSENT) & (jnp.arange(bodies.shape[0]) != X + task.slot_obj[k])
     top = pos[:, 2] + task.ent_height
 
+    rim = task.slot_rim[k]
+    depth = jnp.stack([rim[0], rim[0], rim[1], rim[1]])                    # wall mid-planes from the centre
+    length = jnp.stack([rim[1], rim[1], rim[0], rim[0]])                   # half lengths of the walls
+    slide = jnp.linspace(-1.0, 1.0, RIM_SLIDE)[None] * jnp.maximum(length - 0.02, 0.0)[:, None]       # [4, S]
+    local_n = jnp.asarray(WALLS)
+    local_t = jnp.stack([-local_n[:, 1], local_n[:, 0], local_n[:, 2]], -1)
+    local_pts = depth[:, None, None] * local_n[:, None] + slide[..., None] * local_t[:, None]       # [4, S, 3]
+    points = (obj_pos + local_pts @ obj_mat.T).reshape(-1, 3)                                       # [C, 3]
+    normals = jnp.repeat(local_n @ obj_mat.T, RIM_SLIDE, axis=0)                                    # [C, 3]
+
     def room(along, across, floor):  # clearance from what reaches `floor` of points `along` the normal x `across`
-        tangents = jnp.stack([-normals[:, 1], normals[:, 0]], -1)                     # [4, 2]
+        tangents = jnp.stack([-normals[:, 1], normals[:, 0]], -1)
         samples = (points[:, None, None, :2] + along[None, :, None, None] * normals[:, None, None, :2]
-                   + across[None, None, :, None] * tangents[:, None, None]).reshape(4, -1, 2)
+                   + across[None, None, :, None] * tangents[:, None, None])
+        samples = samples.reshape(points.shape[0], -1, 2)
         local = jnp.einsum("wsei,eij->wsej", samples[:, :, None] - pos[None, None, :, :2], mat[:, :2, :2])
         gap = jnp.linalg.norm(jnp.maximum(jnp.abs(local) - task.ent_half[None, None], 0.0), axis=-1)
-        return jnp.min(jnp.where((there & (top > floor))[None, None], gap, jnp.inf), axis=(1, 2))   # [4]
+        return jnp.min(jnp.where((there & (top > floor))[None, None], gap, jnp.inf), axis=(1, 2))   # [C]
 
-    hand = room(jnp.array([-HAND_HALF[1], HAND_HALF[1]]), jnp.linspace(-HAND_HALF[0], HAND_HALF[0], 5),
+    hand = room(jnp.linspace(-HAND_HALF[0], HAND_HALF[0], 7), jnp.array([-HAND_HALF[1], HAND_HALF[1]]),
                 site_z + HAND_FLOOR - 0.01)
     fingers = room(jnp.array([-FINGER_SPAN[1], -FINGER_SPAN[0], FINGER_SPAN[0], FINGER_SPAN[1]]),
                    jnp.array([-FINGER_HALF, FINGER_HALF]), site_z - FINGER_DEPTH)
     clear = jnp.minimum(hand, fingers)
     base = jnp.linalg.norm(points[:, :2] - jnp.asarray(core.spec.base_pos[:2]), axis=-1)
-    return jnp.argmax(10 * jnp.minimum(clear, RIM_CLEAR) - base)
+    allowed = jnp.repeat(task.slot_rim_walls[k], RIM_SLIDE)
+    c = jnp.argmax(jnp.where(allowed, 10 * jnp.minimum(clear, RIM_CLEAR) - base, -jnp.inf))
+    return points[c], normals[c]
 
 
+TURN_IN_PLACE = 0.3        # rad: a carried object's alignment turn larger than this is made before moving on
 WRIST_SOFT_LIMIT = 2.6      # rad: joint 7 (range +-2.897) is kept inside this when a turn has a choice
 
 
@@ -140,6 +158,19 @@ def _turn(delta, period, q7):
         return delta
     options = jnp.stack([delta, delta - period, delta + period])
     cost = jnp.abs(options) + 10.0 * jnp.maximum(jnp.abs(q7 - options) - WRIST_SOFT_LIMIT, 0.0)
+    return options[jnp.argmin(cost)]
+
+
+def _square_turn(delta, q7, carry, dest, base):
+    """The turn that aligns a square footprint held by the Panda (a bowl, a plate): any of `delta`'s quarter-turn
+    equivalents looks the same, and a walled object held by its wall turns about the grip site, so the one chosen
+    leaves the grip site nearest the base when the object stands at `dest` (a far wall grasp placed far off is
+    out of the arm's reach), with joint 7 inside WRIST_SOFT_LIMIT and, other things equal, the shorter turn."""
+    options = _wrap(delta, np.pi / 2) + np.pi / 2 * jnp.arange(-2, 3)
+    c, s = jnp.cos(options), jnp.sin(options)
+    site_xy = dest[:2] + jnp.stack([c * carry[0] - s * carry[1], s * carry[0] + c * carry[1]], -1)
+    cost = (jnp.linalg.norm(site_xy - base[:2], axis=-1) + 0.02 * jnp.abs(options)
+            + 10.0 * jnp.maximum(jnp.abs(q7 - options) - WRIST_SOFT_LIMIT, 0.0))
     return options[jnp.argmin(cost)]
 
 
@@ -182,12 +213,9 @@ def _world_action(core: Core, data, task, es, noise_scale):
     use_rim = jnp.array(False)
     rim_yaw = jnp.array(0.0)
     if is_panda:   # a walled object (a bowl is wider than the fingers open): straddle one of its walls
-        walls = jnp.array([[1.0, 0, 0], [-1.0, 0, 0], [0, 1.0, 0], [0, -1.0, 0]])
-        points = obj_pos + (walls * jnp.stack([rim[0], rim[0], rim[1], rim[1]])[:, None]) @ obj_mat.T
-        w = _rim_wall(core, data, task, k, points, walls @ obj_mat.T, grasp[2])
-        normal = obj_mat @ walls[w]
+        point, normal = _rim_grasp(core, data, task, k, obj_pos, obj_mat, grasp[2])
         use_rim = rim[0] > 0
-        grasp = jnp.where(use_rim, points[w] + obj_mat[:, 2] * task.slot_grasp[k][2] + es.offset, grasp)
+        grasp = jnp.where(use_rim, point + obj_mat[:, 2] * task.slot_grasp[k][2] + es.offset, grasp)
         rim_yaw = jnp.arctan2(normal[1], normal[0])        # the fingers close along the wall's normal
 
     # --- its destination: on an object, or a region of a body (table: the world body)
@@ -237,19 +265,6 @@ def _world_action(core: Core, data, task, es, noise_scale):
     manip_done = jnp.where(opening, aq > art.open_above, aq < art.closed_below)
     art_held = data.eq_active[art.eq] if len(idx.art_eq) else jnp.array(False)
 
-    # --- waypoints per phase
-    target = jnp.where(is_pick, grasp, handle_reach)
-    above = lambda p, z: jnp.concatenate([p[:2], z[None]])  # noqa: E731
-    lift = above(ee, travel)
-    retreat = jnp.where(is_pick, pre, handle_reach + jnp.array([0.0, 0.0, 0.06]))
-    stay = lambda p: jnp.where(is_pick, p, ee)  # noqa: E731  (phases 4-6 are pick-and-place only)
-    wps = jnp.stack([above(target, travel), target, target, jnp.where(is_pick, lift, manip_wp),
-                     stay(above(pre, travel)), stay(pre), stay(place), jnp.where(is_pick, place, ee), retreat, lift])
-    wp = wps[es.phase]
-    err = wp - ee
-    dist = jnp.linalg.norm(err)
-    xy_err = jnp.linalg.norm(err[:2])
-
     # --- orientation: fingers across the object / handle, then the object turned to its destination
     obj_yaw = _yaw(obj_mat)
     grip_yaw = jnp.where(is_pick, obj_yaw, _yaw(owner_mat))
@@ -270,11 +285,50 @@ def _world_action(core: Core, data, task, es, noise_scale):
     d_yaw = _yaw(d_mat)
     # With the Panda, a square footprint (a bowl, a can) is aligned modulo a quarter turn (it looks the same),
     # which keeps the wrist's turns short; the hand keeps its half-turn alignment (its reports were made so).
-    align_goal = ee_rpy[2] + jnp.where(square, _turn(d_yaw - obj_yaw, np.pi / 2, q7), _turn(d_yaw - obj_yaw, np.pi, q7))
+    if is_panda:
+        base = jnp.asarray(core.spec.base_pos, jnp.float32)
+        square_turn = _square_turn(d_yaw - obj_yaw, q7, carry, dest, base)
+    else:
+        square_turn = 0.0
+    align_goal = ee_rpy[2] + jnp.where(square, square_turn, _turn(d_yaw - obj_yaw, np.pi, q7))
     carrying = is_pick & (es.phase >= 3) & (es.phase <= 6)
+    if is_panda:
+        # The Panda turns a carried object once it is up at travel height, and in place before carrying it on
+        # if the turn is large: an object held by its wall swings around the grip site, and lower down it
+        # swept into tall fixtures (a plate into the cabinet beside it).
+        carrying = carrying & ((es.phase >= 4) | (ee[2] > travel - 0.05))
+        turn_first = (es.phase == 4) & (jnp.abs(align_goal - ee_rpy[2]) > TURN_IN_PLACE)
+    else:
+        turn_first = jnp.array(False)
     yaw_goal = jnp.where(es.phase <= 2, grip_goal + es.rot_bias[2], jnp.where(carrying, align_goal, ee_rpy[2]))
+
+    # --- waypoints per phase
+    target = jnp.where(is_pick, grasp, handle_reach)
+    above = lambda p, z: jnp.concatenate([p[:2], z[None]])  # noqa: E731
+    lift = above(ee, travel)
+    opened_at = place
+    if is_panda:
+        # Once let go, a rim-held object's grasp point is no longer where the site is (its carry falls back to
+        # the centre grasp), so the Panda opens where it let go and backs off by the pre-place offset from there
+        # (moving toward the new place point dragged a plate out of its region with the inner finger).
+        opened_at = es.release
+        pre_retreat = es.release + (pre - place)
+    else:
+        pre_retreat = pre
+    retreat = jnp.where(is_pick, pre_retreat, handle_reach + jnp.array([0.0, 0.0, 0.06]))
+    stay = lambda p: jnp.where(is_pick, p, ee)  # noqa: E731  (phases 4-6 are pick-and-place only)
+    wps = jnp.stack([above(target, travel), target, target, jnp.where(is_pick, lift, manip_wp),
+                     stay(above(jnp.where(turn_first, ee, pre), travel)), stay(pre), stay(place),
+                     jnp.where(is_pick, opened_at, ee), retreat, lift])
+    wp = wps[es.phase]
+    err = wp - ee
+    dist = jnp.linalg.norm(err)
+    xy_err = jnp.linalg.norm(err[:2])
+
     rot_goal = jnp.stack([es.rot_bias[0] + (PANDA_ROLL if is_panda else 0.0), es.rot_bias[1], yaw_goal])
-    rot_err = _wrap(rot_goal - ee_rpy, 2 * np.pi)
+    # Yaw goals are the site's yaw plus a chosen turn, which may exceed half a turn (to spare joint 7 or to end
+    # nearer the base): its error is that turn, not wrapped (wrapping would send a turn of pi either way).
+    rot_err = _wrap(rot_goal - ee_rpy, 2 * np.pi).at[2].set(yaw_goal - ee_rpy[2])
 
     waiting = (es.phase == 2) | (es.phase == 7)
     phase_done = jnp.stack([
@@ -309,6 +363,7 @@ def _world_action(core: Core, data, task, es, noise_scale):
         stage=jnp.where(stage_done & ~done, es.stage + 1, es.stage),
         phase=jnp.where(stage_done, 0, next_phase),
         counter=jnp.where((waiting & ~phase_done) | done, es.counter + 1, 0),
+        release=jnp.where(phase_done & (es.phase == 6), ee, es.release),
         key=key)
     return action.astype(jnp.float32), new
 

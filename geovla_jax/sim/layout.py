@@ -56,6 +56,7 @@ class TaskTables:
     slot_grasp: jax.Array     # [T, F, 3] grasp point in the slot body's frame
     slot_grip: jax.Array      # [T, F] finger opening when grasping it
     slot_rim: jax.Array       # [T, F, 2] its walls' mid-planes (x, y) for a rim grasp (0: grasp at slot_grasp)
+    slot_rim_walls: jax.Array  # [T, F, 4] bool: which walls (+x, -x, +y, -y) a rim grasp may take
     slot_ipos: jax.Array      # [T, F, 3] the slot body's centre of mass (its first part's centre)
     stand_obj: jax.Array      # [T] int32 object standing on the stand (-1: no stand)
     stand_half: jax.Array     # [T, 3] the stand's half sizes
@@ -247,7 +248,8 @@ def task_tables(spec: scene.SceneSpec, index: scene.SceneIndex, tasks) -> TaskTa
         slot_obj=np.full((T, F), -1, np.int32), slot_size=np.zeros((T, F, P, 3), f32),
         slot_pos=np.zeros((T, F, P, 3), f32), slot_rgba=np.zeros((T, F, P, 4), f32),
         slot_grasp=np.zeros((T, F, 3), f32), slot_grip=np.full((T, F), 0.02, f32),
-        slot_rim=np.zeros((T, F, 2), f32), slot_ipos=np.zeros((T, F, 3), f32),
+        slot_rim=np.zeros((T, F, 2), f32), slot_rim_walls=np.ones((T, F, 4), bool),
+        slot_ipos=np.zeros((T, F, 3), f32),
         stand_obj=np.full((T,), -1, np.int32), stand_half=np.full((T, 3), 1e-3, f32),
         goal_kind=np.zeros((T, G), np.int32), goal_is_goal=np.zeros((T, G), bool),
         goal_slot=np.zeros((T, G), np.int32), goal_obj=np.zeros((T, G), np.int32),
@@ -285,7 +287,7 @@ def task_tables(spec: scene.SceneSpec, index: scene.SceneIndex, tasks) -> TaskTa
             model = objects.CATEGORIES[task.objects[obj]]
             out.slot_size[t, k], out.slot_pos[t, k], out.slot_rgba[t, k] = _slot_look(task.objects[obj], P)
             out.slot_grasp[t, k], out.slot_grip[t, k] = model.grasp, model.grip
-            out.slot_rim[t, k] = model.rim
+            out.slot_rim[t, k], out.slot_rim_walls[t, k] = model.rim, model.rim_walls
             out.slot_ipos[t, k] = model.parts[0].pos
         for o, (name, cat) in enumerate(spec.objects):
             out.obj_top[t, o] = objects.CATEGORIES[cat].top

@@ -52,6 +52,8 @@ class ObjectModel:
     regions: dict = dataclasses.field(default_factory=dict)
     rim: tuple = (0.0, 0.0)     # walled objects: (x, y) of the walls' mid-planes, where the Panda's fingers
                                 # straddle a wall (a bowl is wider than they open); (0, 0): grasp at `grasp`
+    rim_walls: tuple = (True, True, True, True)   # which walls (+x, -x, +y, -y) the fingers may take (not
+                                                  # the one a pan's handle leaves)
 
     @property
     def height(self) -> float:
@@ -87,6 +89,23 @@ def _walled(length, width, height, rgba, floor=0.004, wall=0.005, wall_rgba=None
 def bowl(diameter, height, rgba, wall_rgba=None):
     parts, inner, rim = _walled(diameter, diameter, height, rgba, wall_rgba=wall_rgba)
     return ObjectModel(parts, grasp=(0, 0, 0.6 * height), top=2 * 0.004, rim=rim)
+
+
+def plate(diameter, height, rgba, face_rgba):
+    """A dish with a raised rim: the Panda lifts it by the rim (it is wider than the fingers open), at a height that
+    keeps the fingertips off the table; the hand takes it at its centre."""
+    face = Part((diameter / 2 - 0.015, diameter / 2 - 0.015, 0.0005), (0, 0, 0.0065), face_rgba)
+    parts, _, rim = _walled(diameter, diameter, height, rgba, floor=0.003, wall=0.006, extra=(face,))
+    return ObjectModel(parts, grasp=(0.0, 0.0, 0.0185), top=2 * 0.003, rim=rim)
+
+
+def frypan(diameter, height, rgba, inside_rgba, handle_rgba):
+    """A pan: a walled dish with a handle along +x; the Panda takes it by a wall other than the handle's."""
+    inside = Part((diameter / 2 - 0.013, diameter / 2 - 0.013, 0.0005), (0, 0, 0.0065), inside_rgba)
+    handle = Part((0.06, 0.013, 0.008), (diameter / 2 + 0.06, 0, 0.75 * height), handle_rgba)
+    parts, _, rim = _walled(diameter, diameter, height, rgba, floor=0.003, wall=0.006, extra=(inside, handle))
+    return ObjectModel(parts, grasp=(0, 0, 0.75 * height), top=2 * 0.003, rim=rim,
+                       rim_walls=(False, True, True, True))
 
 
 def solid(length, width, height, rgba, band=None, lid=None, cap=None, label_at=0.5):
@@ -140,13 +159,8 @@ CATEGORIES: dict[str, ObjectModel] = {
     "white_bowl": bowl(0.1, 0.045, _rgb(0.93, 0.93, 0.9)),
     "glazed_rim_porcelain_ramekin": _item(solid(0.07, 0.07, 0.04, _rgb(0.93, 0.9, 0.82), band=_rgb(0.55, 0.33, 0.18),
                                                 label_at=0.9)),
-    "plate": ObjectModel((Part((0.06, 0.06, 0.0075), (0, 0, 0.0075), _rgb(0.88, 0.88, 0.86), collide=True),
-                          Part((0.045, 0.045, 0.0005), (0, 0, 0.0155), _rgb(0.97, 0.97, 0.95))),
-                         grasp=(0.0, 0.0, 0.012), top=0.015),
-    "chefmate_8_frypan": ObjectModel((Part((0.085, 0.085, 0.02), (0, 0, 0.02), _rgb(0.13, 0.13, 0.14), collide=True),
-                                      Part((0.072, 0.072, 0.001), (0, 0, 0.041), _rgb(0.24, 0.24, 0.26)),
-                                      Part((0.06, 0.013, 0.008), (0.145, 0, 0.03), _rgb(0.2, 0.16, 0.12))),
-                                     grasp=(0, 0, 0.03), top=0.04),
+    "plate": plate(0.12, 0.022, _rgb(0.88, 0.88, 0.86), _rgb(0.97, 0.97, 0.95)),
+    "chefmate_8_frypan": frypan(0.17, 0.04, _rgb(0.13, 0.13, 0.14), _rgb(0.24, 0.24, 0.26), _rgb(0.2, 0.16, 0.12)),
     "moka_pot": ObjectModel((Part((0.04, 0.04, 0.035), (0, 0, 0.035), SILVER, collide=True),
                              Part((0.035, 0.035, 0.035), (0, 0, 0.105), _rgb(0.8, 0.8, 0.82)),
                              Part((0.018, 0.018, 0.007), (0, 0, 0.147), BLACK),
