@@ -96,9 +96,50 @@ HAND_FLOOR = panda.GRIP_SITE_Z - panda.HAND_BOX_POS[2] - panda.HAND_BOX_HALF[2] 
 FINGER_SPAN = (0.04, 0.066)  # m from the grip site along the travel: the open fingers' inner and outer faces
 FINGER_HALF = 0.0105        # m: a finger's half width across the travel
 FINGER_DEPTH = 0.0094       # m the fingertips reach below the grip site
+PAD_SPAN = (-0.0044, 0.0116)  # m: the finger pads' extent in height about the grip site (panda.py's pad boxes)
 RIM_CLEAR = 0.03            # m of clearance around the hand that counts as free
-RIM_SLIDE = 5               # grasp points per wall, spread along it (the fingers stay 2 cm inside its ends)
+RIM_SLIDE = 5               # grasp points per wall, spread along it
+RIM_END = 0.026             # m the outermost point keeps from the wall's end (mid-plane of the wall across):
+                            # the finger's half width, that wall's half thickness and the descent's tolerance
+                            # (a fingertip landed on the top of the wall across and the descent stalled there)
 WALLS = np.array([[1.0, 0, 0], [-1.0, 0, 0], [0, 1.0, 0], [0, -1.0, 0]])   # +x, -x, +y, -y (objects.rim_walls)
+
+
+WAY_MARGIN = 0.12          # m: things this near the straight way from the site to its next stop set the travel height
+
+
+def _entities(core: Core, data, task):
+    """Bodies [E] of the scene's fixtures and objects (slot bodies for the moved ones), their positions and
+    rotations, and whether each is present in this task."""
+    idx = core.index
+    bodies = jnp.concatenate([jnp.asarray(idx.fixture_body, jnp.int32).reshape(-1),
+                              jnp.stack([predicates.object_body(idx, task, o) for o in range(task.obj_slot.shape[0])])])
+    return bodies, data.xpos[bodies], data.xmat[bodies], task.ent_kind != layout.PLACE_ABSENT
+
+
+def _way_top(core: Core, data, task, start, end, skip):
+    """Highest top of the present things within WAY_MARGIN of the straight xy way from `start` to `end` (slot
+    `skip` not counted: the object in the hand; -1: none)."""
+    _, pos, mat, there = _entities(core, data, task)
+    X = len(core.spec.fixtures)
+    there = there & ((skip < 0) | (jnp.arange(pos.shape[0]) != X + task.slot_obj[jnp.maximum(skip, 0)]))
+    samples = start[None, :2] + jnp.linspace(0.0, 1.0, 9)[:, None] * (end[:2] - start[:2])[None]       # [9, 2]
+    local = jnp.einsum("sei,eij->sej", samples[:, None] - pos[None, :, :2], mat[:, :2, :2])
+    gap = jnp.min(jnp.linalg.norm(jnp.maximum(jnp.abs(local) - task.ent_half[None], 0.0), axis=-1), axis=0)
+    return jnp.max(jnp.where(there & (gap < WAY_MARGIN), pos[:, 2] + task.ent_height, 0.0))
+
+
+def rim_candidates(rim):
+    """The Panda's candidate pinch points on a walled object with wall mid-planes `rim` = (x, y): [4, RIM_SLIDE, 3]
+    in its body frame (z = 0; the grasp height is added), RIM_SLIDE along each of WALLS, and the walls' normals
+    [4, 3] (the fingers close along them)."""
+    rim = jnp.asarray(rim)
+    depth = jnp.stack([rim[0], rim[0], rim[1], rim[1]])                    # wall mid-planes from the centre
+    length = jnp.stack([rim[1], rim[1], rim[0], rim[0]])                   # half lengths of the walls
+    slide = jnp.linspace(-1.0, 1.0, RIM_SLIDE)[None] * jnp.maximum(length - RIM_END, 0.0)[:, None]    # [4, S]
+    normal = jnp.asarray(WALLS, rim.dtype)
+    tangent = jnp.stack([-normal[:, 1], normal[:, 0], normal[:, 2]], -1)
+    return depth[:, None, None] * normal[:, None] + slide[..., None] * tangent[:, None], normal
 
 
 def _rim_grasp(core: Core, data, task, k, obj_pos, obj_mat, site_z):
@@ -108,22 +149,14 @@ def _rim_grasp(core: Core, data, task, k, obj_pos, obj_mat, site_z):
     things that reach above its bottom; the open fingers, both sides of the wall, from things that reach above
     their tips), failing that the one with the most room. Sliding along the wall lets the hand box pass beside a
     tall neighbour (a wine bottle by a bowl) instead of giving that wall up. Returns (point [3], normal [3])."""
-    idx, X = core.index, len(core.spec.fixtures)
-    bodies = jnp.concatenate([jnp.asarray(idx.fixture_body, jnp.int32).reshape(-1),
-                              jnp.stack([predicates.object_body(idx, task, o) for o in range(task.obj_slot.shape[0])])])
-    pos, mat = data.xpos[bodies], data.xmat[bodies]
-    there = (task.ent_kind != layout.PLACE_ABSENT) & (jnp.arange(bodies.shape[0]) != X + task.slot_obj[k])
+    X = len(core.spec.fixtures)
+    bodies, pos, mat, there = _entities(core, data, task)
+    there = there & (jnp.arange(bodies.shape[0]) != X + task.slot_obj[k])
     top = pos[:, 2] + task.ent_height
 
-    rim = task.slot_rim[k]
-    depth = jnp.stack([rim[0], rim[0], rim[1], rim[1]])                    # wall mid-planes from the centre
-    length = jnp.stack([rim[1], rim[1], rim[0], rim[0]])                   # half lengths of the walls
-    slide = jnp.linspace(-1.0, 1.0, RIM_SLIDE)[None] * jnp.maximum(length - 0.02, 0.0)[:, None]       # [4, S]
-    local_n = jnp.asarray(WALLS)
-    local_t = jnp.stack([-local_n[:, 1], local_n[:, 0], local_n[:, 2]], -1)
-    local_pts = depth[:, None, None] * local_n[:, None] + slide[..., None] * local_t[:, None]       # [4, S, 3]
+    local_pts, local_n = rim_candidates(task.slot_rim[k])
     points = (obj_pos + local_pts @ obj_mat.T).reshape(-1, 3)                                       # [C, 3]
-    normals = jnp.repeat(local_n @ obj_mat.T, RIM_SLIDE, axis=0)                                    # [C, 3]
+    normals = jnp.repeat(jnp.asarray(local_n) @ obj_mat.T, RIM_SLIDE, axis=0)                       # [C, 3]
 
     def room(along, across, floor):  # clearance from what reaches `floor` of points `along` the normal x `across`
         tangents = jnp.stack([-normals[:, 1], normals[:, 0]], -1)
@@ -146,7 +179,7 @@ def _rim_grasp(core: Core, data, task, k, obj_pos, obj_mat, site_z):
 
 
 TURN_IN_PLACE = 0.3        # rad: a carried object's alignment turn larger than this is made before moving on
-WRIST_SOFT_LIMIT = 2.6      # rad: joint 7 (range +-2.897) is kept inside this when a turn has a choice
+WRIST_SOFT_LIMIT = 2.3      # rad: joint 7 (range +-2.897) is kept inside this when a turn has a choice
 
 
 def _turn(delta, period, q7):
@@ -233,9 +266,18 @@ def _world_action(core: Core, data, task, es, noise_scale):
     front = d_mat @ jnp.array([0.0, -1.0, 0.0])
     pre = jnp.where(task.goal_front[g], place + FRONT_CLEAR * front, place + jnp.array([0.0, 0.0, HOVER]))
     below = jnp.maximum(carry[2], 0.0)
-    clear = task.clear_z + CLEAR
+    clear = clear_held = task.clear_z + CLEAR
+    if is_panda:
+        # The Panda clears what lies along its way (to the object, then to the pre-place point), the object it
+        # goes to included (its fingers collide: they swept a bowl off the cabinet's top), not every static
+        # thing in the scene: a lower way is shorter, and the arm less stretched, within LIBERO's horizons.
+        in_hand = is_pick & (es.phase >= 3) & (es.phase <= 6)
+        stop = jnp.where(in_hand, pre, jnp.where(es.phase <= 2, grasp, ee))
+        way = _way_top(core, data, task, ee, stop, jnp.where(in_hand, k, -1)) + CLEAR
+        clear = jnp.where(is_pick, way, clear)
+        clear_held = jnp.where(is_pick, way, clear_held)
     travel_free = jnp.maximum(es.travel_z, clear)
-    travel_held = jnp.maximum(es.travel_z, jnp.maximum(clear, dest[2] + HOVER) + below)
+    travel_held = jnp.maximum(es.travel_z, jnp.maximum(clear_held, dest[2] + HOVER) + below)
     travel = jnp.where(is_pick & (es.phase >= 3) & (es.phase <= 6), travel_held, travel_free)
 
     # --- an articulation goal
@@ -317,8 +359,13 @@ def _world_action(core: Core, data, task, es, noise_scale):
         pre_retreat = pre
     retreat = jnp.where(is_pick, pre_retreat, handle_reach + jnp.array([0.0, 0.0, 0.06]))
     stay = lambda p: jnp.where(is_pick, p, ee)  # noqa: E731  (phases 4-6 are pick-and-place only)
-    wps = jnp.stack([above(target, travel), target, target, jnp.where(is_pick, lift, manip_wp),
-                     stay(above(jnp.where(turn_first, ee, pre), travel)), stay(pre), stay(place),
+    approach, carry_to = above(target, travel), above(jnp.where(turn_first, ee, pre), travel)
+    if is_panda:   # up first, then across (the way's height may rise at a new stage)
+        low = is_pick & (ee[2] < travel - 0.03)
+        approach = jnp.where(low, above(ee, travel), approach)
+        carry_to = jnp.where(low, above(ee, travel), carry_to)
+    wps = jnp.stack([approach, target, target, jnp.where(is_pick, lift, manip_wp),
+                     stay(carry_to), stay(pre), stay(place),
                      jnp.where(is_pick, opened_at, ee), retreat, lift])
     wp = wps[es.phase]
     err = wp - ee

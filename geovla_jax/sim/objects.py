@@ -148,7 +148,10 @@ def book(rgba):
 
 def _container(length, width, height, rgba, wall_rgba=None):
     parts, inner, rim = _walled(length, width, height, rgba, floor=0.005, wall=0.006, wall_rgba=wall_rgba)
-    return ObjectModel(parts, grasp=(0, 0, 0.6 * height), top=0.01, regions={"contain_region": inner}, rim=rim)
+    # a wall is pinched at 60% of its height, and at least 1.2 cm above the floor (the Panda's fingertips reach
+    # about 1 cm below the pinch: a tray's 3 cm wall is pinched at 2.2 cm, not on its 1 cm floor)
+    grasp_z = max(0.6 * height, 0.01 + 0.012)
+    return ObjectModel(parts, grasp=(0, 0, grasp_z), top=0.01, regions={"contain_region": inner}, rim=rim)
 
 
 RED, WHITE, SILVER, BLACK = _rgb(0.78, 0.12, 0.09), _rgb(0.95, 0.94, 0.9), _rgb(0.74, 0.75, 0.77), _rgb(0.08, 0.08, 0.08)

@@ -1,0 +1,105 @@
+"""The Panda expert's grasp geometry, checked on the object models themselves (no simulation): where its open
+fingers go when they pinch a walled object's wall, and which way it turns a square object it carries."""
+
+import numpy as np
+import pytest
+
+from geovla_jax.sim import expert, objects
+
+WALLED = sorted(name for name, model in objects.CATEGORIES.items() if model.rim[0] > 0)
+
+
+def _finger_boxes(point, normal, grasp_z):
+    """The two open fingers as axis-aligned boxes (lo, hi) in the object's frame, straddling `point`."""
+    tangent = np.array([-normal[1], normal[0], 0.0])
+    mid, half_n = np.mean(expert.FINGER_SPAN), np.ptp(expert.FINGER_SPAN) / 2
+    half = np.abs(normal) * half_n + np.abs(tangent) * expert.FINGER_HALF
+    boxes = []
+    for side in (-1.0, 1.0):
+        centre = point + side * mid * normal
+        lo, hi = centre - half, centre + half
+        lo[2], hi[2] = grasp_z - expert.FINGER_DEPTH, grasp_z + 0.05
+        boxes.append((lo, hi))
+    return boxes
+
+
+def _overlap(a, b, margin=0.0):
+    return bool(np.all(a[0] < b[1] + margin) and np.all(b[0] < a[1] + margin))
+
+
+def _part_box(part):
+    return np.asarray(part.pos) - np.asarray(part.size), np.asarray(part.pos) + np.asarray(part.size)
+
+
+def _candidates(model):
+    points, normals = (np.asarray(v) for v in expert.rim_candidates(np.asarray(model.rim, np.float32)))
+    for w, allowed in enumerate(model.rim_walls):
+        for point in points[w]:
+            yield w, allowed, point, normals[w]
+
+
+def _straddled(model, point):
+    """Index of the part (not the floor) whose footprint holds `point`: the wall the fingers pinch."""
+    inside = [i for i, p in enumerate(model.parts[1:], 1)
+              if np.all(np.abs(point[:2] - np.asarray(p.pos[:2])) <= np.asarray(p.size[:2]) + 1e-9)]
+    assert inside, f"pinch point {point} lies on no wall"
+    return inside[0]
+
+
+@pytest.mark.parametrize("name", WALLED)
+def test_rim_pinch_points_leave_the_fingers_clear_of_the_objects_other_parts(name):
+    """Every candidate on an allowed wall: the open fingers touch neither the walls across (the ends of the wall
+    they pinch stay RIM_END inside) nor a handle; the fingertips stay above the floor and the pads meet the wall."""
+    model = objects.CATEGORIES[name]
+    grasp_z = model.grasp[2]
+    floor_top = model.parts[0].pos[2] + model.parts[0].size[2]
+    for w, allowed, point, normal in _candidates(model):
+        if not allowed:
+            continue
+        wall = _straddled(model, point)
+        for finger in _finger_boxes(point, normal, grasp_z):
+            for i, part in enumerate(model.parts[1:], 1):
+                box = _part_box(part)
+                if i == wall or box[1][2] - box[0][2] < 0.002:       # the pinched wall; flat decals
+                    continue
+                assert not _overlap(finger, box, margin=0.004), (name, w, point, i)
+        wall_top = model.parts[wall].pos[2] + model.parts[wall].size[2]
+        assert grasp_z - expert.FINGER_DEPTH > floor_top + 0.002, (name, "fingertips on the floor")
+        pad = min(wall_top, grasp_z + expert.PAD_SPAN[1]) - max(floor_top, grasp_z + expert.PAD_SPAN[0])
+        assert pad >= 0.005, (name, f"pads meet the wall over {pad * 1000:.1f} mm only")
+
+
+def test_the_pans_handle_wall_is_excluded_because_the_fingers_would_meet_the_handle():
+    model = objects.CATEGORIES["chefmate_8_frypan"]
+    handle = _part_box(model.parts[-1])
+    hits = {w: False for w in range(4)}
+    for w, _, p, n in _candidates(model):
+        hits[w] |= any(_overlap(f, handle) for f in _finger_boxes(p, n, model.grasp[2]))
+    assert hits[0] and not model.rim_walls[0]                   # +x: the handle's side, and excluded
+    assert not any(hit for w, hit in hits.items() if model.rim_walls[w])
+
+
+def _site_after(turn, carry, dest):
+    c, s = np.cos(turn), np.sin(turn)
+    return dest[:2] + np.array([c * carry[0] - s * carry[1], s * carry[0] + c * carry[1]])
+
+
+def test_a_square_object_held_by_its_far_wall_is_turned_to_put_the_site_nearest_the_base():
+    base, dest = np.array([-0.66, 0.0, 0.0]), np.array([-0.05, 0.21, 0.0])
+    carry = np.array([0.054, 0.0, 0.02])                         # held by the wall away from the base
+    turn = float(expert._square_turn(0.0, -0.86, carry, dest, base))
+    site = _site_after(turn, carry, dest)
+    options = [_site_after(k * np.pi / 2, carry, dest) for k in range(4)]
+    assert np.linalg.norm(site - base[:2]) == pytest.approx(min(np.linalg.norm(o - base[:2]) for o in options),
+                                                            abs=1e-5)
+    assert abs(abs(turn) - np.pi) < 1e-5                         # a half turn: the near wall ends up the far one
+    assert abs(-0.86 - turn) <= expert.WRIST_SOFT_LIMIT          # the way that keeps joint 7 off its stop
+
+
+def test_a_square_turn_keeps_joint_7_inside_its_soft_limit_when_it_can():
+    base, dest, carry = np.zeros(3), np.array([0.5, 0.0, 0.0]), np.array([-0.04, 0.0, 0.0])  # already nearest
+    for q7 in (-2.0, 0.0, 2.0):
+        for delta in (-1.2, 0.3, 1.4):
+            turn = float(expert._square_turn(delta, q7, carry, dest, base))
+            assert abs(q7 - turn) <= expert.WRIST_SOFT_LIMIT + 1e-6, (q7, delta, turn)
+            assert abs((turn - delta) / (np.pi / 2) - round((turn - delta) / (np.pi / 2))) < 1e-5   # same look
