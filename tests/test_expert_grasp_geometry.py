@@ -103,3 +103,46 @@ def test_a_square_turn_keeps_joint_7_inside_its_soft_limit_when_it_can():
             turn = float(expert._square_turn(delta, q7, carry, dest, base))
             assert abs(q7 - turn) <= expert.WRIST_SOFT_LIMIT + 1e-6, (q7, delta, turn)
             assert abs((turn - delta) / (np.pi / 2) - round((turn - delta) / (np.pi / 2))) < 1e-5   # same look
+
+
+OBLONG = sorted(name for name, model in objects.CATEGORIES.items()
+                if model.rim[0] == 0 and abs(model.parts[0].size[0] - model.parts[0].size[1]) >= 0.002)
+
+
+@pytest.mark.parametrize("name", OBLONG)
+def test_slid_and_slanted_pinches_keep_both_pads_on_the_long_faces(name):
+    """Every allowed candidate pinch of an oblong solid: the fingers open wide enough for its chord, and both
+    pads (where they meet the long faces, either side of a slanted pinch's site) stay inside its ends."""
+    hx, hy = objects.CATEGORIES[name].parts[0].size[:2]
+    offsets, slants, ok = (np.asarray(v) for v in expert.slide_candidates((hx, hy)))
+    assert ok[(offsets == 0) & (slants == 0)].all()             # the square-on centre pinch is always there
+    for offset, slant in zip(offsets[ok], slants[ok]):
+        chord = 2 * hy / np.cos(slant)
+        assert chord <= (expert.MAX_PINCH if slant else 2 * expert.FINGER_SPAN[0]) + 1e-6, (name, slant, chord)
+        contacts = offset + np.array([-1, 1]) * hy * np.tan(slant)
+        assert np.all(np.abs(contacts) + expert.FINGER_HALF + expert.SLIDE_KEEP <= hx + 1e-6), (name, offset, slant)
+
+
+def test_butter_may_be_pinched_slanted_but_not_the_wide_cookie_box():
+    _, butter_slants, butter_ok = (np.asarray(v) for v in expert.slide_candidates((0.04, 0.0225)))
+    assert {round(float(v), 2) for v in butter_slants[butter_ok]} == {round(float(v), 2) for v in expert.SLANTS}
+    _, cookie_slants, cookie_ok = (np.asarray(v) for v in expert.slide_candidates((0.06, 0.04)))
+    assert not np.any(cookie_slants[cookie_ok])                  # 8 cm across: only square-on
+
+
+def test_room_is_the_gap_from_the_swept_footprint_to_the_nearest_counted_box():
+    pos = np.array([[0.3, 0.0, 0.0], [0.0, -0.2, 0.0]], np.float32)
+    quarter = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]], np.float32)
+    mat = np.stack([np.eye(3, dtype=np.float32), quarter])         # the second box turned a quarter
+    half = np.array([[0.02, 0.03], [0.05, 0.01]], np.float32)       # ... so its y half is 0.05 in the world
+    point = np.zeros((1, 3), np.float32)
+    along, across = np.linspace(-0.1, 0.1, 5, dtype=np.float32), np.array([-0.03, 0.0, 0.03], np.float32)
+    x_dir, y_dir = np.array([[1.0, 0, 0]], np.float32), np.array([[0, 1.0, 0]], np.float32)
+    both = np.array([True, True])
+    # Footprint along x (|x| <= 0.1, |y| <= 0.03): 0.3 - 0.02 - 0.1 to the first box, 0.2 - 0.05 - 0.03 to
+    # the second; along y (|x| <= 0.03, |y| <= 0.1): 0.3 - 0.02 - 0.03, and 0.2 - 0.05 - 0.1.
+    assert float(expert.room(pos, mat, half, both, point, x_dir, along, across)[0]) == pytest.approx(0.12, abs=1e-6)
+    assert float(expert.room(pos, mat, half, both, point, y_dir, along, across)[0]) == pytest.approx(0.05, abs=1e-6)
+    first = np.array([True, False])
+    assert float(expert.room(pos, mat, half, first, point, y_dir, along, across)[0]) == pytest.approx(0.25, abs=1e-6)
+    assert np.isinf(float(expert.room(pos, mat, half, ~both, point, y_dir, along, across)[0]))

@@ -20,6 +20,7 @@ drawn from the expert's rng.
 
 from __future__ import annotations
 
+
 import flax.struct
 import jax
 import jax.numpy as jnp
@@ -129,6 +130,40 @@ def _way_top(core: Core, data, task, start, end, skip):
     return jnp.max(jnp.where(there & (gap < WAY_MARGIN), pos[:, 2] + task.ent_height, 0.0))
 
 
+def room(pos, mat, half, counted, points, normals, along, across):
+    """[C] xy clearance of points [C, 3] swept `along` their normals [C, 3] and `across` them (offset grids, m)
+    from the things [E] (positions [E, 3], rotations [E, 3, 3], half footprints [E, 2]) that `counted` marks."""
+    tangents = jnp.stack([-normals[:, 1], normals[:, 0]], -1)
+    samples = (points[:, None, None, :2] + along[None, :, None, None] * normals[:, None, None, :2]
+               + across[None, None, :, None] * tangents[:, None, None])
+    samples = samples.reshape(points.shape[0], -1, 2)
+    local = jnp.einsum("wsei,eij->wsej", samples[:, :, None] - pos[None, None, :, :2], mat[:, :2, :2])
+    gap = jnp.linalg.norm(jnp.maximum(jnp.abs(local) - half[None, None], 0.0), axis=-1)
+    return jnp.min(jnp.where(counted[None, None], gap, jnp.inf), axis=(1, 2))
+
+
+HAND_ALONG = np.linspace(-HAND_HALF[0], HAND_HALF[0], 7)       # sample offsets of the hand box's footprint
+HAND_ACROSS = np.array([-HAND_HALF[1], HAND_HALF[1]])
+OPEN_FINGERS_ALONG = np.array([-FINGER_SPAN[1], -FINGER_SPAN[0], FINGER_SPAN[0], FINGER_SPAN[1]])
+OPEN_FINGERS_ACROSS = np.array([-FINGER_HALF, FINGER_HALF])
+
+
+def _grasp_room(core: Core, data, task, k, points, normals, site_z, fingers: bool = True):
+    """[C] clearance of the Panda's hand box (long along the fingers' travel, `normals` [C, 3]) with its grip
+    site at `points` [C, 3] and height `site_z`, from the things that reach above its bottom, and (`fingers`) of
+    the open fingers from those that reach above their tips; slot `k` (the object taken or held) not counted."""
+    X = len(core.spec.fixtures)
+    _, pos, mat, there = _entities(core, data, task)
+    there = there & (jnp.arange(pos.shape[0]) != X + task.slot_obj[k])
+    top = pos[:, 2] + task.ent_height
+    half = task.ent_half
+    clear = room(pos, mat, half, there & (top > site_z + HAND_FLOOR - 0.01), points, normals, HAND_ALONG, HAND_ACROSS)
+    if fingers:
+        clear = jnp.minimum(clear, room(pos, mat, half, there & (top > site_z - FINGER_DEPTH), points, normals,
+                                        OPEN_FINGERS_ALONG, OPEN_FINGERS_ACROSS))
+    return clear
+
+
 def rim_candidates(rim):
     """The Panda's candidate pinch points on a walled object with wall mid-planes `rim` = (x, y): [4, RIM_SLIDE, 3]
     in its body frame (z = 0; the grasp height is added), RIM_SLIDE along each of WALLS, and the walls' normals
@@ -149,33 +184,53 @@ def _rim_grasp(core: Core, data, task, k, obj_pos, obj_mat, site_z):
     things that reach above its bottom; the open fingers, both sides of the wall, from things that reach above
     their tips), failing that the one with the most room. Sliding along the wall lets the hand box pass beside a
     tall neighbour (a wine bottle by a bowl) instead of giving that wall up. Returns (point [3], normal [3])."""
-    X = len(core.spec.fixtures)
-    bodies, pos, mat, there = _entities(core, data, task)
-    there = there & (jnp.arange(bodies.shape[0]) != X + task.slot_obj[k])
-    top = pos[:, 2] + task.ent_height
-
     local_pts, local_n = rim_candidates(task.slot_rim[k])
     points = (obj_pos + local_pts @ obj_mat.T).reshape(-1, 3)                                       # [C, 3]
     normals = jnp.repeat(jnp.asarray(local_n) @ obj_mat.T, RIM_SLIDE, axis=0)                       # [C, 3]
-
-    def room(along, across, floor):  # clearance from what reaches `floor` of points `along` the normal x `across`
-        tangents = jnp.stack([-normals[:, 1], normals[:, 0]], -1)
-        samples = (points[:, None, None, :2] + along[None, :, None, None] * normals[:, None, None, :2]
-                   + across[None, None, :, None] * tangents[:, None, None])
-        samples = samples.reshape(points.shape[0], -1, 2)
-        local = jnp.einsum("wsei,eij->wsej", samples[:, :, None] - pos[None, None, :, :2], mat[:, :2, :2])
-        gap = jnp.linalg.norm(jnp.maximum(jnp.abs(local) - task.ent_half[None, None], 0.0), axis=-1)
-        return jnp.min(jnp.where((there & (top > floor))[None, None], gap, jnp.inf), axis=(1, 2))   # [C]
-
-    hand = room(jnp.linspace(-HAND_HALF[0], HAND_HALF[0], 7), jnp.array([-HAND_HALF[1], HAND_HALF[1]]),
-                site_z + HAND_FLOOR - 0.01)
-    fingers = room(jnp.array([-FINGER_SPAN[1], -FINGER_SPAN[0], FINGER_SPAN[0], FINGER_SPAN[1]]),
-                   jnp.array([-FINGER_HALF, FINGER_HALF]), site_z - FINGER_DEPTH)
-    clear = jnp.minimum(hand, fingers)
+    clear = _grasp_room(core, data, task, k, points, normals, site_z)
     base = jnp.linalg.norm(points[:, :2] - jnp.asarray(core.spec.base_pos[:2]), axis=-1)
     allowed = jnp.repeat(task.slot_rim_walls[k], RIM_SLIDE)
     c = jnp.argmax(jnp.where(allowed, 10 * jnp.minimum(clear, RIM_CLEAR) - base, -jnp.inf))
     return points[c], normals[c]
+
+
+SLIDE_KEEP = 0.008           # m a slid grasp's finger pads keep from the object's end
+SLANTS = np.array([0.0, -0.3, 0.3, -0.6, 0.6])   # rad the fingers' travel may turn off an oblong's narrow axis
+MAX_PINCH = 0.072            # m: the widest chord the open fingers (0.08 m) take, with room to spare
+
+
+def slide_candidates(half):
+    """The Panda's candidate pinches of an oblong solid with footprint half extents `half` (long along x):
+    offsets [C] of the grip site along its length, slants [C] of the fingers' travel off its y, and whether
+    each is allowed [C] (a slanted pinch's chord at most MAX_PINCH; square-on ones always). A slanted pinch's pads meet the long faces
+    half[1] * tan(slant) either side of the offset; both keep FINGER_HALF + SLIDE_KEEP inside the ends."""
+    half = jnp.asarray(half, jnp.float32)
+    slant = jnp.asarray(SLANTS, jnp.float32)
+    lean = half[1] * jnp.abs(jnp.tan(slant))
+    spare = half[0] - FINGER_HALF - SLIDE_KEEP - lean                                          # [A]
+    offsets = (jnp.linspace(-1.0, 1.0, RIM_SLIDE)[:, None] * jnp.maximum(spare, 0.0)[None]).reshape(-1)
+    ok = jnp.tile((slant == 0) | ((2 * half[1] / jnp.cos(slant) <= MAX_PINCH) & (spare >= 0)), RIM_SLIDE)
+    return offsets, jnp.tile(slant, RIM_SLIDE), ok
+
+
+def _slide_grasp(core: Core, data, task, k, grasp, length, half, ee_yaw):
+    """How the Panda pinches a solid across the side perpendicular to `length` [3] (the footprint's long axis
+    for an oblong; either axis for a square), half extents `half` (along `length`, across): the centre `grasp`
+    square-on, or, if that leaves the hand box or the open fingers less than RIM_CLEAR of room, a point slid
+    along `length` (the pads SLIDE_KEEP inside the ends) with the fingers' travel slanted by one of SLANTS (the
+    object turns square to the pads as they close). The most room wins, then the least slide, slant and turn
+    from the site's yaw `ee_yaw` (the hand box met a milk carton beside the cream cheese; beside the butter a
+    slide was not enough). Returns (point [3], the fingers' travel yaw, its score)."""
+    offsets, slants, ok = slide_candidates(half)
+    points = grasp[None] + offsets[:, None] * length[None]
+    yaw = jnp.arctan2(length[1], length[0]) + np.pi / 2 + slants                               # the fingers' travel
+    normals = jnp.stack([jnp.cos(yaw), jnp.sin(yaw), jnp.zeros_like(yaw)], -1)
+    clear = _grasp_room(core, data, task, k, points, normals, grasp[2])
+    score = (10 * jnp.minimum(clear, RIM_CLEAR) - jnp.abs(offsets) - 0.03 * jnp.abs(slants)
+             - 0.01 * jnp.abs(_wrap(yaw - ee_yaw, np.pi)))
+    score = jnp.where(ok, score, -jnp.inf)
+    c = jnp.argmax(score)
+    return points[c], yaw[c], score[c]
 
 
 TURN_IN_PLACE = 0.3        # rad: a carried object's alignment turn larger than this is made before moving on
@@ -250,6 +305,15 @@ def _world_action(core: Core, data, task, es, noise_scale):
         use_rim = rim[0] > 0
         grasp = jnp.where(use_rim, point + obj_mat[:, 2] * task.slot_grasp[k][2] + es.offset, grasp)
         rim_yaw = jnp.arctan2(normal[1], normal[0])        # the fingers close along the wall's normal
+    half = task.slot_size[k, 0, :2]
+    square = (jnp.abs(half[0] - half[1]) < 0.002) & is_panda
+    pinch_yaw = jnp.array(0.0)
+    if is_panda:   # a solid: an oblong across its narrow side, a square either way, slid if a neighbour is near
+        a_point, a_yaw, a_score = _slide_grasp(core, data, task, k, grasp, obj_mat[:, 0], half, ee_rpy[2])
+        b_point, b_yaw, b_score = _slide_grasp(core, data, task, k, grasp, obj_mat[:, 1], half[::-1], ee_rpy[2])
+        other = square & (b_score > a_score)
+        grasp = jnp.where(use_rim, grasp, jnp.where(other, b_point, a_point))
+        pinch_yaw = jnp.where(other, b_yaw, a_yaw)
 
     # --- its destination: on an object, or a region of a body (table: the world body)
     b = task.goal_obj[g]
@@ -266,7 +330,7 @@ def _world_action(core: Core, data, task, es, noise_scale):
     front = d_mat @ jnp.array([0.0, -1.0, 0.0])
     pre = jnp.where(task.goal_front[g], place + FRONT_CLEAR * front, place + jnp.array([0.0, 0.0, HOVER]))
     below = jnp.maximum(carry[2], 0.0)
-    clear = clear_held = task.clear_z + CLEAR
+    clear = task.clear_z + CLEAR
     if is_panda:
         # The Panda clears what lies along its way (to the object, then to the pre-place point), the object it
         # goes to included (its fingers collide: they swept a bowl off the cabinet's top), not every static
@@ -275,9 +339,8 @@ def _world_action(core: Core, data, task, es, noise_scale):
         stop = jnp.where(in_hand, pre, jnp.where(es.phase <= 2, grasp, ee))
         way = _way_top(core, data, task, ee, stop, jnp.where(in_hand, k, -1)) + CLEAR
         clear = jnp.where(is_pick, way, clear)
-        clear_held = jnp.where(is_pick, way, clear_held)
     travel_free = jnp.maximum(es.travel_z, clear)
-    travel_held = jnp.maximum(es.travel_z, jnp.maximum(clear_held, dest[2] + HOVER) + below)
+    travel_held = jnp.maximum(es.travel_z, jnp.maximum(clear, dest[2] + HOVER) + below)
     travel = jnp.where(is_pick & (es.phase >= 3) & (es.phase <= 6), travel_held, travel_free)
 
     # --- an articulation goal
@@ -314,15 +377,13 @@ def _world_action(core: Core, data, task, es, noise_scale):
     # in front of it), a walled object's with them closing across its wall.
     along_front = ~is_pick & art.slide & is_panda
     q7 = q[idx.robot.arm_qpos[6]] if is_panda else None
-    half = task.slot_size[k, 0, :2]
-    square = (jnp.abs(half[0] - half[1]) < 0.002) & is_panda
-    # The Panda's fingers travel along its grip site's x (in yaw): an oblong object is taken across its narrow
-    # side (the footprint's y: x is the long axis, objects.py), a square one either way; the hand's wider
-    # opening takes either side.
-    narrow = is_pick & is_panda & ~square
+    # The Panda's fingers travel along its grip site's x (in yaw), as _slide_grasp chose for a solid (an oblong
+    # across its narrow side: the footprint's y, x being the long axis, objects.py); the hand's wider opening
+    # takes either side.
+    solid = is_pick & is_panda & ~use_rim
     grip_goal = ee_rpy[2] + jnp.where(is_pick & use_rim, _turn(rim_yaw - ee_rpy[2], np.pi, q7),
                                       jnp.where(along_front, _turn(grip_yaw - ee_rpy[2], np.pi, q7),
-                                                jnp.where(narrow, _turn(grip_yaw + np.pi / 2 - ee_rpy[2], np.pi, q7),
+                                                jnp.where(solid, _turn(pinch_yaw - ee_rpy[2], np.pi, q7),
                                                           _turn(grip_yaw - ee_rpy[2], np.pi / 2, q7))))
     d_yaw = _yaw(d_mat)
     # With the Panda, a square footprint (a bowl, a can) is aligned modulo a quarter turn (it looks the same),
@@ -333,6 +394,17 @@ def _world_action(core: Core, data, task, es, noise_scale):
     else:
         square_turn = 0.0
     align_goal = ee_rpy[2] + jnp.where(square, square_turn, _turn(d_yaw - obj_yaw, np.pi, q7))
+    if is_panda:
+        # Set onto something (the table's regions included), an oblong object may stand across its alignment if
+        # the hand box, long along the fingers' travel, has no room above the place point the aligned way (it met
+        # a mug on the plate beside the pudding's region); into a container it keeps the alignment (it must fit).
+        across_goal = ee_rpy[2] + _turn(d_yaw + np.pi / 2 - obj_yaw, np.pi, q7)
+        yaws = jnp.stack([align_goal, across_goal])
+        travel_dirs = jnp.stack([jnp.cos(yaws), jnp.sin(yaws), jnp.zeros(2)], -1)
+        place_room = _grasp_room(core, data, task, k, jnp.broadcast_to(place, (2, 3)), travel_dirs, place[2], False)
+        onto = (kind == layout.GOAL_ON) | (rbody == 0)        # onto an object, or into a region of the table
+        cross = onto & ~square & (place_room[0] < RIM_CLEAR) & (place_room[1] > place_room[0])
+        align_goal = jnp.where(cross, across_goal, align_goal)
     carrying = is_pick & (es.phase >= 3) & (es.phase <= 6)
     if is_panda:
         # The Panda turns a carried object once it is up at travel height, and in place before carrying it on
