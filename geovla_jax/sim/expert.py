@@ -20,7 +20,6 @@ drawn from the expert's rng.
 
 from __future__ import annotations
 
-
 import flax.struct
 import jax
 import jax.numpy as jnp
@@ -202,8 +201,9 @@ MAX_PINCH = 0.072            # m: the widest chord the open fingers (0.08 m) tak
 def slide_candidates(half):
     """The Panda's candidate pinches of an oblong solid with footprint half extents `half` (long along x):
     offsets [C] of the grip site along its length, slants [C] of the fingers' travel off its y, and whether
-    each is allowed [C] (a slanted pinch's chord at most MAX_PINCH; square-on ones always). A slanted pinch's pads meet the long faces
-    half[1] * tan(slant) either side of the offset; both keep FINGER_HALF + SLIDE_KEEP inside the ends."""
+    each is allowed [C] (a slanted pinch's chord at most MAX_PINCH; square-on ones always). A slanted
+    pinch's pads meet the long faces half[1] * tan(slant) either side of the offset; both keep FINGER_HALF +
+    SLIDE_KEEP inside the ends."""
     half = jnp.asarray(half, jnp.float32)
     slant = jnp.asarray(SLANTS, jnp.float32)
     lean = half[1] * jnp.abs(jnp.tan(slant))
