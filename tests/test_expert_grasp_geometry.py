@@ -146,3 +146,55 @@ def test_room_is_the_gap_from_the_swept_footprint_to_the_nearest_counted_box():
     first = np.array([True, False])
     assert float(expert.room(pos, mat, half, first, point, y_dir, along, across)[0]) == pytest.approx(0.25, abs=1e-6)
     assert np.isinf(float(expert.room(pos, mat, half, ~both, point, y_dir, along, across)[0]))
+
+
+def _corners(model, data, g, signs):
+    return data.geom_xpos[g] + (signs * model.geom_size[g]) @ data.geom_xmat[g].reshape(3, 3).T
+
+
+def test_the_clearance_counts_moving_parts_where_mujoco_puts_their_colliding_geoms():
+    """Every drawer of a scene is one more box in expert._entities (an open drawer reaches out of its cabinet's
+    footprint). With the parts opened and the fixtures turned, each of its colliding geoms, as MuJoCo's kinematics
+    places it, lies inside its box, and the box is no larger than they are; a part with no colliding geom (the
+    microwave's door) is not counted."""
+    import copy
+    import types
+
+    import jax
+    import jax.numpy as jnp
+    import mujoco
+
+    from geovla_jax.sim import env as env_lib
+
+    env = env_lib.make_env("libero_90", image_size=32, robot="panda")
+    counted = {}
+    for scene_name in ("KITCHEN_SCENE5", "KITCHEN_SCENE6"):       # a cabinet's three drawers; a microwave's door
+        core = env.core_of(scene_name)
+        tables, _ = env.task_tables(scene_name)
+        task = jax.tree.map(lambda v: jnp.asarray(v[0]), tables)
+        model = copy.deepcopy(core.model)
+        for k, body in enumerate(np.asarray(core.index.fixture_body).reshape(-1)):
+            model.body_pos[body] = (0.1 * k, 0.25, 0.0)
+            model.body_quat[body] = (np.cos(0.35), 0.0, 0.0, np.sin(0.35))       # yaw 0.7 rad
+        data = mujoco.MjData(model)
+        arts = core.arts
+        data.qpos[arts.qpos] = arts.hi
+        mujoco.mj_kinematics(model, data)
+        state = types.SimpleNamespace(xpos=jnp.asarray(data.xpos), xmat=jnp.asarray(data.xmat.reshape(-1, 3, 3)))
+        bodies, pos, mat, half, height, there = (np.asarray(v) for v in expert._entities(core, state, task))
+        A = len(arts.body)
+        for a, body in enumerate(arts.body):
+            e = len(pos) - A + a
+            assert bodies[e] == body
+            geoms = [g for g in np.flatnonzero(model.geom_bodyid == body)
+                     if model.geom_contype[g] or model.geom_conaffinity[g]]
+            counted[scene_name] = counted.get(scene_name, 0) + bool(there[e])
+            assert bool(there[e]) == bool(geoms)
+            if not geoms:
+                continue
+            signs = np.array(np.meshgrid(*[[-1, 1]] * 3)).reshape(3, -1).T
+            corners = np.concatenate([_corners(model, data, g, signs) for g in geoms])
+            local = (corners - pos[e]) @ mat[e]
+            np.testing.assert_allclose(np.abs(local[:, :2]).max(0), half[e], atol=1e-5)
+            np.testing.assert_allclose(local[:, 2].max(), height[e], atol=1e-5)
+    assert counted == {"KITCHEN_SCENE5": 3, "KITCHEN_SCENE6": 0}

@@ -53,7 +53,21 @@ AGENTVIEW = dict(eye=(0.66, 0.0, 0.71), target=(-0.22, 0.0, 0.0), fovy_deg=45.0)
 PANDA_INIT_NOISE = 0.02                        # rad, uniform per arm joint at reset (LIBERO's init states differ
                                                # from init_qpos by ~2 cm at the grip site)
 CORES_KEPT = 4                                 # compiled scenes alive at once (see get_core)
+_NO_BOX = ((0.0, 0.0, 0.0), (0.0, 0.0), 0.0)
 _INERT = fixtures.Articulation("slide", (0, 0, 0), (1, 0, 0), (0, 0), (), (0, 0, 0), 0.0, 0.0, (0, 0))
+
+
+def _parts_box(art: fixtures.Articulation):
+    """(centre (x, y, 0), half (x, y), top) of the box around an articulated part's colliding boxes, in its frame:
+    an open drawer reaches out of its fixture's footprint, and the Panda's fingers meet its colliding boxes (its
+    front and handle are visual; counting them took away every pinch of a bowl below an open drawer's front).
+    None without colliding boxes (the microwave's door, a knob)."""
+    parts = [p for p in art.parts if p.collide]
+    if not parts:
+        return None
+    pos, size = np.array([p.pos for p in parts]), np.array([p.size for p in parts])
+    lo, hi = (pos - size).min(0), (pos + size).max(0)
+    return ((lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, 0.0), tuple((hi[:2] - lo[:2]) / 2), hi[2]
 
 
 @flax.struct.dataclass
@@ -84,6 +98,10 @@ class Articulations:
     qpos: np.ndarray          # [A] int32 qpos address of the joint
     body: np.ndarray          # [A] int32 the moving body
     eq: np.ndarray            # [A] int32 its grasp constraint
+    part_centre: np.ndarray   # [A, 3] centre of the moving body's colliding boxes' footprint (its frame, z = 0)
+    part_half: np.ndarray     # [A, 2] half extents of that footprint
+    part_top: np.ndarray      # [A] top of those boxes above the body's origin
+    part_collides: np.ndarray  # [A] bool: it has colliding boxes (False for the inert row of a scene without parts)
 
 
 @flax.struct.dataclass
@@ -159,7 +177,11 @@ class Core:
             owner_body=np.array([idx.fixture_body[fixture_names.index(n[0])] if n else 0 for n in names], np.int32),
             qpos=np.asarray(idx.art_qpos if len(idx.art_qpos) else [0], np.int32),
             body=np.asarray(idx.art_body if len(idx.art_body) else [0], np.int32),
-            eq=np.asarray(idx.art_eq if len(idx.art_eq) else [0], np.int32))
+            eq=np.asarray(idx.art_eq if len(idx.art_eq) else [0], np.int32),
+            part_centre=col(lambda m: (_parts_box(m) or _NO_BOX)[0]).reshape(-1, 3),
+            part_half=col(lambda m: (_parts_box(m) or _NO_BOX)[1]).reshape(-1, 2),
+            part_top=col(lambda m: (_parts_box(m) or _NO_BOX)[2]),
+            part_collides=np.array([m is not None and _parts_box(m) is not None for m in models]))
 
     # ---- per-world model ----
     def world_model(self, fields: ModelFields):

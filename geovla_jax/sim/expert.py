@@ -109,24 +109,34 @@ WAY_MARGIN = 0.12          # m: things this near the straight way from the site 
 
 
 def _entities(core: Core, data, task):
-    """Bodies [E] of the scene's fixtures and objects (slot bodies for the moved ones), their positions and
-    rotations, and whether each is present in this task."""
-    idx = core.index
+    """The things [E] the Panda's travel and grasps keep clear of: the scene's fixtures, its objects (slot bodies
+    for the moved ones), then the articulations' moving parts (their colliding boxes: an open drawer reaches out
+    of its cabinet's footprint, and a finger landed on one beside a bowl). Their bodies [E], positions [E, 3]
+    (bottom centres), rotations [E, 3, 3], half footprints [E, 2], heights [E] and whether each is present in
+    this task [E]."""
+    idx, arts = core.index, core.arts
     bodies = jnp.concatenate([jnp.asarray(idx.fixture_body, jnp.int32).reshape(-1),
                               jnp.stack([predicates.object_body(idx, task, o) for o in range(task.obj_slot.shape[0])])])
-    return bodies, data.xpos[bodies], data.xmat[bodies], task.ent_kind != layout.PLACE_ABSENT
+    parts = jnp.asarray(arts.body)
+    part_mat = data.xmat[parts]
+    part_pos = data.xpos[parts] + jnp.einsum("aij,aj->ai", part_mat, jnp.asarray(arts.part_centre))
+    return (jnp.concatenate([bodies, parts]),
+            jnp.concatenate([data.xpos[bodies], part_pos]), jnp.concatenate([data.xmat[bodies], part_mat]),
+            jnp.concatenate([task.ent_half, jnp.asarray(arts.part_half)]),
+            jnp.concatenate([task.ent_height, jnp.asarray(arts.part_top)]),
+            jnp.concatenate([task.ent_kind != layout.PLACE_ABSENT, jnp.asarray(arts.part_collides)]))
 
 
 def _way_top(core: Core, data, task, start, end, skip):
     """Highest top of the present things within WAY_MARGIN of the straight xy way from `start` to `end` (slot
     `skip` not counted: the object in the hand; -1: none)."""
-    _, pos, mat, there = _entities(core, data, task)
+    _, pos, mat, half, height, there = _entities(core, data, task)
     X = len(core.spec.fixtures)
     there = there & ((skip < 0) | (jnp.arange(pos.shape[0]) != X + task.slot_obj[jnp.maximum(skip, 0)]))
     samples = start[None, :2] + jnp.linspace(0.0, 1.0, 9)[:, None] * (end[:2] - start[:2])[None]       # [9, 2]
     local = jnp.einsum("sei,eij->sej", samples[:, None] - pos[None, :, :2], mat[:, :2, :2])
-    gap = jnp.min(jnp.linalg.norm(jnp.maximum(jnp.abs(local) - task.ent_half[None], 0.0), axis=-1), axis=0)
-    return jnp.max(jnp.where(there & (gap < WAY_MARGIN), pos[:, 2] + task.ent_height, 0.0))
+    gap = jnp.min(jnp.linalg.norm(jnp.maximum(jnp.abs(local) - half[None], 0.0), axis=-1), axis=0)
+    return jnp.max(jnp.where(there & (gap < WAY_MARGIN), pos[:, 2] + height, 0.0))
 
 
 def room(pos, mat, half, counted, points, normals, along, across):
@@ -147,15 +157,15 @@ OPEN_FINGERS_ALONG = np.array([-FINGER_SPAN[1], -FINGER_SPAN[0], FINGER_SPAN[0],
 OPEN_FINGERS_ACROSS = np.array([-FINGER_HALF, FINGER_HALF])
 
 
-def _grasp_room(core: Core, data, task, k, points, normals, site_z, fingers: bool = True):
+def _grasp_room(core: Core, data, task, k, points, normals, site_z, fingers: bool = True, skip_body=-1):
     """[C] clearance of the Panda's hand box (long along the fingers' travel, `normals` [C, 3]) with its grip
     site at `points` [C, 3] and height `site_z`, from the things that reach above its bottom, and (`fingers`) of
-    the open fingers from those that reach above their tips; slot `k` (the object taken or held) not counted."""
+    the open fingers from those that reach above their tips; slot `k` (the object taken or held) and the body
+    `skip_body` (a destination) not counted."""
     X = len(core.spec.fixtures)
-    _, pos, mat, there = _entities(core, data, task)
-    there = there & (jnp.arange(pos.shape[0]) != X + task.slot_obj[k])
-    top = pos[:, 2] + task.ent_height
-    half = task.ent_half
+    bodies, pos, mat, half, height, there = _entities(core, data, task)
+    there = there & (jnp.arange(pos.shape[0]) != X + task.slot_obj[k]) & (bodies != skip_body)
+    top = pos[:, 2] + height
     clear = room(pos, mat, half, there & (top > site_z + HAND_FLOOR - 0.01), points, normals, HAND_ALONG, HAND_ACROSS)
     if fingers:
         clear = jnp.minimum(clear, room(pos, mat, half, there & (top > site_z - FINGER_DEPTH), points, normals,
@@ -395,15 +405,22 @@ def _world_action(core: Core, data, task, es, noise_scale):
         square_turn = 0.0
     align_goal = ee_rpy[2] + jnp.where(square, square_turn, _turn(d_yaw - obj_yaw, np.pi, q7))
     if is_panda:
-        # Set onto something (the table's regions included), an oblong object may stand across its alignment if
-        # the hand box, long along the fingers' travel, has no room above the place point the aligned way (it met
-        # a mug on the plate beside the pudding's region); into a container it keeps the alignment (it must fit).
+        # Set onto something (the table's regions included), or into a fixture's region its footprint fits turned
+        # (a drawer), an oblong object may stand across its alignment if the hand box, long along the fingers'
+        # travel, has no room above the place point the aligned way (it met a mug on the plate beside the
+        # pudding's region, and the cabinet's top board over its open top drawer); the destination itself (the
+        # drawer) is not counted. Into an object (a basket) it keeps the alignment.
         across_goal = ee_rpy[2] + _turn(d_yaw + np.pi / 2 - obj_yaw, np.pi, q7)
         yaws = jnp.stack([align_goal, across_goal])
         travel_dirs = jnp.stack([jnp.cos(yaws), jnp.sin(yaws), jnp.zeros(2)], -1)
-        place_room = _grasp_room(core, data, task, k, jnp.broadcast_to(place, (2, 3)), travel_dirs, place[2], False)
+        place_room = _grasp_room(core, data, task, k, jnp.broadcast_to(place, (2, 3)), travel_dirs, place[2], False,
+                                 skip_body=dbody)
         onto = (kind == layout.GOAL_ON) | (rbody == 0)        # onto an object, or into a region of the table
-        cross = onto & ~square & (place_room[0] < RIM_CLEAR) & (place_room[1] > place_room[0])
+        fixture_parts = jnp.concatenate([jnp.asarray(idx.fixture_body, jnp.int32).reshape(-1), jnp.asarray(arts.body)])
+        into_fixture = (kind == layout.GOAL_IN) & jnp.any(rbody == fixture_parts)
+        fits_across = (half[1] <= task.goal_half[g, 0]) & (half[0] <= task.goal_half[g, 1])
+        cross = ((onto | (into_fixture & fits_across)) & ~square & (place_room[0] < RIM_CLEAR)
+                 & (place_room[1] > place_room[0]))
         align_goal = jnp.where(cross, across_goal, align_goal)
     carrying = is_pick & (es.phase >= 3) & (es.phase <= 6)
     if is_panda:
