@@ -1,9 +1,17 @@
 """The Panda expert's grasp geometry, checked on the object models themselves (no simulation): where its open
-fingers go when they pinch a walled object's wall, and which way it turns a square object it carries."""
+fingers go when they pinch a walled object's wall, and which way it turns a square object it carries; and the
+moving parts its clearance counts, against MuJoCo's kinematics (no stepping)."""
 
+import copy
+import types
+
+import jax
+import jax.numpy as jnp
+import mujoco
 import numpy as np
 import pytest
 
+from geovla_jax.sim import env as env_lib
 from geovla_jax.sim import expert, objects
 
 WALLED = sorted(name for name, model in objects.CATEGORIES.items() if model.rim[0] > 0)
@@ -157,15 +165,6 @@ def test_the_clearance_counts_moving_parts_where_mujoco_puts_their_colliding_geo
     footprint). With the parts opened and the fixtures turned, each of its colliding geoms, as MuJoCo's kinematics
     places it, lies inside its box, and the box is no larger than they are; a part with no colliding geom (the
     microwave's door) is not counted."""
-    import copy
-    import types
-
-    import jax
-    import jax.numpy as jnp
-    import mujoco
-
-    from geovla_jax.sim import env as env_lib
-
     env = env_lib.make_env("libero_90", image_size=32, robot="panda")
     counted = {}
     for scene_name in ("KITCHEN_SCENE5", "KITCHEN_SCENE6"):       # a cabinet's three drawers; a microwave's door

@@ -169,6 +169,7 @@ class Core:
         def col(fn, dtype=f32):
             return np.array([fn(m) if m is not None else fn(_INERT) for m in models], dtype)
         fixture_names = [n for n, _ in self.spec.fixtures]
+        boxes = [(_parts_box(m) if m is not None else None) or _NO_BOX for m in models]
         return Articulations(
             pos=col(lambda m: m.pos).reshape(-1, 3), axis=col(lambda m: m.axis).reshape(-1, 3),
             slide=col(lambda m: m.kind == "slide", bool), handle=col(lambda m: m.handle).reshape(-1, 3),
@@ -178,10 +179,8 @@ class Core:
             qpos=np.asarray(idx.art_qpos if len(idx.art_qpos) else [0], np.int32),
             body=np.asarray(idx.art_body if len(idx.art_body) else [0], np.int32),
             eq=np.asarray(idx.art_eq if len(idx.art_eq) else [0], np.int32),
-            part_centre=col(lambda m: (_parts_box(m) or _NO_BOX)[0]).reshape(-1, 3),
-            part_half=col(lambda m: (_parts_box(m) or _NO_BOX)[1]).reshape(-1, 2),
-            part_top=col(lambda m: (_parts_box(m) or _NO_BOX)[2]),
-            part_collides=np.array([m is not None and _parts_box(m) is not None for m in models]))
+            part_centre=np.array([b[0] for b in boxes], f32), part_half=np.array([b[1] for b in boxes], f32),
+            part_top=np.array([b[2] for b in boxes], f32), part_collides=np.array([b is not _NO_BOX for b in boxes]))
 
     # ---- per-world model ----
     def world_model(self, fields: ModelFields):

@@ -416,8 +416,8 @@ def _world_action(core: Core, data, task, es, noise_scale):
         place_room = _grasp_room(core, data, task, k, jnp.broadcast_to(place, (2, 3)), travel_dirs, place[2], False,
                                  skip_body=dbody)
         onto = (kind == layout.GOAL_ON) | (rbody == 0)        # onto an object, or into a region of the table
-        fixture_parts = jnp.concatenate([jnp.asarray(idx.fixture_body, jnp.int32).reshape(-1), jnp.asarray(arts.body)])
-        into_fixture = (kind == layout.GOAL_IN) & jnp.any(rbody == fixture_parts)
+        fixture_bodies = np.concatenate([np.asarray(idx.fixture_body).reshape(-1), np.asarray(idx.art_body)])
+        into_fixture = (kind == layout.GOAL_IN) & jnp.any(rbody == jnp.asarray(fixture_bodies, jnp.int32))
         fits_across = (half[1] <= task.goal_half[g, 0]) & (half[0] <= task.goal_half[g, 1])
         cross = ((onto | (into_fixture & fits_across)) & ~square & (place_room[0] < RIM_CLEAR)
                  & (place_room[1] > place_room[0]))
