@@ -4,6 +4,7 @@ into contact.
 
     python bench/panda_step_split.py --suite=libero_goal --task=3 --worlds=16
     python bench/panda_step_split.py --worlds=64,256 --profile_dir=$OUT/trace --out=$OUT/split.json   # device
+    python bench/panda_step_split.py --worlds=64,256 --cones=elliptic,pyramidal   # the same rows per cone type
 
 Why: on an H100 the Panda's env step ran ~500 world control steps/s at 64 and at 256 worlds (BENCHMARKS.md),
 no faster per world with more of them, so some stage's cost grows with the batch. Rows: the median wall
@@ -11,12 +12,19 @@ time of each stage for all the worlds, and of a whole substep (osc.substep) and 
 (env.step, 25 substeps). The stages run on the same pre-stepped state, so their sum approximates a
 substep but need not equal it (XLA fuses across stage boundaries in the whole one). `--profile_dir` also
 writes a jax.profiler trace of a few env.step calls at the largest batch, to read kernel by kernel.
+
+`--cones`: the scenes are compiled with each friction-cone type in turn (robosuite's is elliptic; ours
+pyramidal, panda.CONE). MJX's
+Newton step for elliptic cones assembles a dense [rows, rows] matrix contact by contact before J^T C J,
+where pyramidal cones need only a diagonal, so the solve's cost per world differs most between the two.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+
+import mujoco
 
 import common
 import jax
@@ -26,7 +34,29 @@ from mujoco import mjx
 
 from geovla_jax.shared import compiling
 from geovla_jax.sim import env as sim_env
-from geovla_jax.sim import expert, osc
+from geovla_jax.sim import expert, osc, panda, scene
+
+CONES = {"elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC, "pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL}
+
+
+def make_env(suite: str, task: int, cone: str):
+    """The suite's Panda env with `task`'s scene compiled under `cone` (get_core's cache cleared first, so the
+    core is built here and then served from the cache)."""
+    load = scene.load_model
+
+    def load_with_cone(spec):
+        model = load(spec)
+        model.opt.cone = CONES[cone]
+        return model
+
+    sim_env.get_core.cache_clear()
+    scene.load_model = load_with_cone
+    try:
+        env = sim_env.make_env(suite, image_size=32, robot="panda")
+        env.reset(jax.random.PRNGKey(0), np.array([task]), np.zeros(1, int))   # builds the core now
+    finally:
+        scene.load_model = load
+    return env
 
 
 def _stages(idx):
@@ -67,19 +97,23 @@ def main(argv=None):
     p.add_argument("--worlds", default="16", help="comma-separated batch sizes")
     p.add_argument("--warm_steps", type=int, default=30, help="expert control steps before timing (contacts)")
     p.add_argument("--iters", type=int, default=5)
+    p.add_argument("--cones", default=panda.CONE,
+                   help=f"comma-separated friction cone types, of {sorted(CONES)} (default: the models')")
     p.add_argument("--profile_dir", default="", help="write a jax.profiler trace of env.step at the last batch")
     p.add_argument("--out", default="", help="optional JSON output path")
     args = p.parse_args(argv)
     print(common.environment(), flush=True)
-    env = sim_env.make_env(args.suite, image_size=32, robot="panda")
     rows = []
-    for n in [int(w) for w in args.worlds.split(",")]:
-        row, state, action = split(env, args.task, n, args.warm_steps, args.iters)
-        rows.append(row)
-        print(f"{n} worlds: {row['constraint_rows']} constraint rows, nv {row['nv']}, "
-              f"{row['contact_slots']} contact slots; control step {row['control_step_ms']:.1f} ms", flush=True)
-        for name, ms in row["stages_ms"].items():
-            print(f"  {name:42s} {ms:9.2f} ms", flush=True)
+    for cone in args.cones.split(","):
+        env = make_env(args.suite, args.task, cone)
+        for n in [int(w) for w in args.worlds.split(",")]:
+            row, state, action = split(env, args.task, n, args.warm_steps, args.iters)
+            row["cone"] = cone
+            rows.append(row)
+            print(f"{cone} cones, {n} worlds: {row['constraint_rows']} constraint rows, nv {row['nv']}, "
+                  f"{row['contact_slots']} contact slots; control step {row['control_step_ms']:.1f} ms", flush=True)
+            for name, ms in row["stages_ms"].items():
+                print(f"  {name:42s} {ms:9.2f} ms", flush=True)
     if args.profile_dir:
         jax.block_until_ready(env.step(state, action))
         with jax.profiler.trace(args.profile_dir):

@@ -113,6 +113,23 @@ def test_a_square_turn_keeps_joint_7_inside_its_soft_limit_when_it_can():
             assert abs((turn - delta) / (np.pi / 2) - round((turn - delta) / (np.pi / 2))) < 1e-5   # same look
 
 
+def test_a_rim_pinch_is_the_nearest_the_base_outside_the_arms_inner_reach_and_room_comes_first():
+    """Pinches near the base (the black bowl on the stove): those inside REACH_MIN (where the arm folds onto joint
+    4's limit) lose to the nearest one outside it; with every one inside, the least inside is taken; with every
+    one outside, simply the nearest; and one with room beats one without, wherever it is."""
+    base = jnp.array([0.24, 0.30, 0.34, 0.37])               # four candidates' distances from the base
+    room = jnp.full(4, expert.RIM_CLEAR)
+    allowed = jnp.ones(4, bool)
+    assert expert.REACH_MIN > 0.30
+    assert int(expert.rim_choice(room, base, allowed)) == 2   # 0.34: the nearest outside REACH_MIN
+    far = base + 0.2
+    assert int(expert.rim_choice(room, far, allowed)) == 0    # all outside: simply the nearest
+    assert int(expert.rim_choice(room, base - 0.1, allowed)) == 3   # all inside: the least inside
+    cramped = room.at[3].set(0.0)
+    assert int(expert.rim_choice(cramped, base - 0.1, allowed)) == 2
+    assert int(expert.rim_choice(room, base, allowed.at[3].set(False).at[2].set(False))) == 1
+
+
 OBLONG = sorted(name for name, model in objects.CATEGORIES.items()
                 if model.rim[0] == 0 and abs(model.parts[0].size[0] - model.parts[0].size[1]) >= 0.002)
 

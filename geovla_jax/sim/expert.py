@@ -83,6 +83,10 @@ def _rotate(v, axis, angle):
 # damping keeps it from overshooting), the gripper's ramp takes 8 steps to close, and "pointing down" is
 # roll = pi in our Euler angles (the site's z axis points down at LIBERO's init_qpos).
 PANDA_GAIN = 2.5
+DESCENT_XY_TOL = 0.005      # m: the Panda's last DESCENT_HOLD of a grasp descent waits for its xy error to fall
+DESCENT_HOLD = 0.06         # below this (the site lagged 14 mm inward of a bowl's wall as it came down near the
+                            # arm's inner reach, and the inner finger landed on the far wall), for at most
+DESCENT_HOLD_STEPS = 15     # control steps (where the xy error cannot close, it comes down as before)
 PANDA_WAIT = 10
 PANDA_ROLL = np.pi
 HANDLE_STANDOFF = 0.022    # m in front of a handle where the Panda's grip site closes (pads clear the face)
@@ -103,6 +107,10 @@ RIM_END = 0.026             # m the outermost point keeps from the wall's end (m
                             # the finger's half width, that wall's half thickness and the descent's tolerance
                             # (a fingertip landed on the top of the wall across and the descent stalled there)
 WALLS = np.array([[1.0, 0, 0], [-1.0, 0, 0], [0, 1.0, 0], [0, -1.0, 0]])   # +x, -x, +y, -y (objects.rim_walls)
+REACH_MIN = 0.33            # m from the base (horizontal) a rim pinch keeps if it can: nearer than ~0.27 m, at
+                            # 0.04-0.15 m over the table, joint 4 is at its limit (fully folded; osc in free space)
+                            # and a descent stalls; with 0.29 m, 2 of 8 carries still stalled with joints 5 and 6
+                            # at their limits (the black bowl on the stove, libero_spatial 7)
 
 
 WAY_MARGIN = 0.12          # m: things this near the straight way from the site to its next stop set the travel height
@@ -189,18 +197,26 @@ def rim_candidates(rim):
 def _rim_grasp(core: Core, data, task, k, obj_pos, obj_mat, site_z):
     """Where the Panda pinches a walled object: a point on one of its walls (of those its model allows), with
     the fingers closing along that wall's normal. Candidates are RIM_SLIDE points along each wall; the one taken
-    is the nearest the base among those with RIM_CLEAR of room (the hand box, long along the fingers' travel, from
-    things that reach above its bottom; the open fingers, both sides of the wall, from things that reach above
-    their tips), failing that the one with the most room. Sliding along the wall lets the hand box pass beside a
-    tall neighbour (a wine bottle by a bowl) instead of giving that wall up. Returns (point [3], normal [3])."""
+    is the nearest the base, but no nearer than REACH_MIN, among those with RIM_CLEAR of room (the hand box, long
+    along the fingers' travel, from things that reach above its bottom; the open fingers, both sides of the wall,
+    from things that reach above their tips), failing that the one with the most room. Sliding along the wall
+    lets the hand box pass beside a tall neighbour (a wine bottle by a bowl) instead of giving that wall up.
+    Returns (point [3], normal [3])."""
     local_pts, local_n = rim_candidates(task.slot_rim[k])
     points = (obj_pos + local_pts @ obj_mat.T).reshape(-1, 3)                                       # [C, 3]
     normals = jnp.repeat(jnp.asarray(local_n) @ obj_mat.T, RIM_SLIDE, axis=0)                       # [C, 3]
     clear = _grasp_room(core, data, task, k, points, normals, site_z)
     base = jnp.linalg.norm(points[:, :2] - jnp.asarray(core.spec.base_pos[:2]), axis=-1)
-    allowed = jnp.repeat(task.slot_rim_walls[k], RIM_SLIDE)
-    c = jnp.argmax(jnp.where(allowed, 10 * jnp.minimum(clear, RIM_CLEAR) - base, -jnp.inf))
+    c = rim_choice(clear, base, jnp.repeat(task.slot_rim_walls[k], RIM_SLIDE))
     return points[c], normals[c]
+
+
+def rim_choice(clear, base, allowed):
+    """Index of the rim pinch taken, from each candidate's room `clear` [C], horizontal distance from the robot's
+    base `base` [C] and whether its wall is allowed [C]: room up to RIM_CLEAR first, then the nearest the base no
+    nearer than REACH_MIN (each cm inside it counts as a mm of room lost)."""
+    reach = base + 10 * jnp.maximum(REACH_MIN - base, 0.0)
+    return jnp.argmax(jnp.where(allowed, 10 * jnp.minimum(clear, RIM_CLEAR) - reach, -jnp.inf))
 
 
 SLIDE_KEEP = 0.008           # m a slid grasp's finger pads keep from the object's end
@@ -485,6 +501,11 @@ def _world_action(core: Core, data, task, es, noise_scale):
     fine = (es.phase == 1) | (es.phase == 6) | waiting
     noise = jax.random.normal(k_noise, (6,)) * noise_scale * jnp.where(fine, 0.02, 0.08)
     trans = jnp.clip(err / ACTION_SCALE[:3] * (PANDA_GAIN if is_panda else 1.0), -1, 1)
+    hold = jnp.array(False)
+    if is_panda:
+        hold = (is_pick & (es.phase == 1) & (xy_err > DESCENT_XY_TOL) & (err[2] < 0) & (err[2] > -DESCENT_HOLD)
+                & (es.counter < DESCENT_HOLD_STEPS))
+        trans = trans.at[2].set(jnp.where(hold, 0.0, trans[2]))
     rot = jnp.clip(rot_err / ACTION_SCALE[3:], -1, 1)
     action = jnp.concatenate([trans, rot]) + noise
     action = jnp.where(waiting, action * jnp.array([1, 1, 1, 0, 0, 0]), action)
@@ -498,7 +519,8 @@ def _world_action(core: Core, data, task, es, noise_scale):
     new = es.replace(
         stage=jnp.where(stage_done & ~done, es.stage + 1, es.stage),
         phase=jnp.where(stage_done, 0, next_phase),
-        counter=jnp.where((waiting & ~phase_done) | done, es.counter + 1, 0),
+        counter=jnp.where((waiting & ~phase_done) | done | hold, es.counter + 1,
+                          jnp.where((es.phase == 1) & ~phase_done, es.counter, 0)),
         release=jnp.where(phase_done & (es.phase == 6), ee, es.release),
         key=key)
     return action.astype(jnp.float32), new

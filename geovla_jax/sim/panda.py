@@ -209,14 +209,25 @@ def attach(root: ET.Element, world: ET.Element, prefix: str = PREFIX, base_pos=B
 AIR = dict(density="1.2", viscosity="2e-05")    # robosuite's base.xml
 
 
-def option_attrs(timestep: float = TIMESTEP, iterations: int = 10, ls_iterations: int = 8, air: bool = True) -> dict:
-    """<option> of the robot's models as robosuite's base.xml sets it: its timestep, Euler with implicit
-    damping, elliptic friction cones with impratio 20, and air (density 1.2, viscosity 2e-5), which is
+# Friction cones: robosuite's base.xml has elliptic ones. MJX's Newton step for elliptic cones assembles a dense
+# [rows, rows] matrix contact by contact, and on an H200 a Panda scene's env.step then cost 8x more at 256
+# worlds than with pyramidal cones, growing in proportion to the batch (BENCHMARKS.md, "The Panda's step by
+# friction cone"). The scripted expert did as well under either (docs/architecture.md §8), so the models use
+# pyramidal cones; "elliptic" gives robosuite's.
+CONE = "pyramidal"
+
+
+def option_attrs(timestep: float = TIMESTEP, iterations: int = 10, ls_iterations: int = 8, air: bool = True,
+                 cone: str = CONE) -> dict:
+    """<option> of the robot's models as robosuite's base.xml sets it but for the cone type (CONE): its
+    timestep, Euler with implicit damping, impratio 20, and air (density 1.2, viscosity 2e-5), which is
     not negligible here: MuJoCo's fluid model drags each body as its inertia-equivalent box, and
     robosuite's placeholder inertias (0.01-0.09 kg m^2 on 0.01-0.5 kg bodies) make those boxes 1-2 m wide,
     so the air slows the gripper's rotation by ~12% (docs/architecture.md §8). Fewer solver iterations than
     robosuite's 100 (Newton)."""
-    attrs = dict(timestep=_fmt(timestep), integrator="Euler", cone="elliptic", impratio="20", gravity="0 0 -9.81",
+    if cone not in ("pyramidal", "elliptic"):
+        raise ValueError(f"option_attrs cone must be 'pyramidal' or 'elliptic', got {cone!r}")
+    attrs = dict(timestep=_fmt(timestep), integrator="Euler", cone=cone, impratio="20", gravity="0 0 -9.81",
                  iterations=str(iterations), ls_iterations=str(ls_iterations))
     if air:
         attrs.update(AIR)
