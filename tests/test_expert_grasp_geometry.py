@@ -116,18 +116,26 @@ def test_a_square_turn_keeps_joint_7_inside_its_soft_limit_when_it_can():
 def test_a_rim_pinch_is_the_nearest_the_base_outside_the_arms_inner_reach_and_room_comes_first():
     """Pinches near the base (the black bowl on the stove): those inside REACH_MIN (where the arm folds onto joint
     4's limit) lose to the nearest one outside it; with every one inside, the least inside is taken; with every
-    one outside, simply the nearest; and one with room beats one without, wherever it is."""
+    one outside, simply the nearest; one with room beats one without, wherever it is; and where the fingers lack
+    room at every wall, the hand box's room counts too."""
     base = jnp.array([0.24, 0.30, 0.34, 0.37])               # four candidates' distances from the base
     room = jnp.full(4, expert.RIM_CLEAR)
     allowed = jnp.ones(4, bool)
+    choice = lambda clear, b, ok=allowed, hand=None: int(expert.rim_choice(  # noqa: E731
+        clear, clear if hand is None else hand, b, ok))
     assert expert.REACH_MIN > 0.30
-    assert int(expert.rim_choice(room, base, allowed)) == 2   # 0.34: the nearest outside REACH_MIN
-    far = base + 0.2
-    assert int(expert.rim_choice(room, far, allowed)) == 0    # all outside: simply the nearest
-    assert int(expert.rim_choice(room, base - 0.1, allowed)) == 3   # all inside: the least inside
-    cramped = room.at[3].set(0.0)
-    assert int(expert.rim_choice(cramped, base - 0.1, allowed)) == 2
-    assert int(expert.rim_choice(room, base, allowed.at[3].set(False).at[2].set(False))) == 1
+    assert choice(room, base) == 2                          # 0.34: the nearest outside REACH_MIN
+    assert choice(room, base + 0.2) == 0                    # all outside: simply the nearest
+    assert choice(room, base - 0.1) == 3                    # all inside: the least inside
+    assert choice(room.at[3].set(0.0), base - 0.1) == 2
+    assert choice(room, base, allowed.at[3].set(False).at[2].set(False)) == 1
+    # the bowl by the wine bottle (libero_goal): every wall's fingers within 2 mm of something, the hand box
+    # roomy only at the third, which is 4 cm farther than the nearest
+    far = jnp.array([0.532, 0.55, 0.573, 0.58])
+    cramped = jnp.array([0.0, 0.0, 0.002, 0.0])
+    assert choice(cramped, far, hand=cramped) == 0                               # no roomier hand box: nearest
+    assert choice(cramped, far, hand=jnp.array([0.0, 0.0, 0.035, 0.019])) == 2   # the roomy hand box
+    assert choice(jnp.zeros(4), far, hand=jnp.zeros(4)) == 0
 
 
 OBLONG = sorted(name for name, model in objects.CATEGORIES.items()

@@ -87,6 +87,9 @@ DESCENT_XY_TOL = 0.005      # m: the Panda's last DESCENT_HOLD of a grasp descen
 DESCENT_HOLD = 0.06         # below this (the site lagged 14 mm inward of a bowl's wall as it came down near the
                             # arm's inner reach, and the inner finger landed on the far wall), for at most
 DESCENT_HOLD_STEPS = 15     # control steps (where the xy error cannot close, it comes down as before)
+PLACE_PATIENCE = 20         # control steps the Panda's descent to a place point may stall within PLACE_NEAR of it
+PLACE_NEAR = 0.02           # m before it lets go there (the wine bottle stood on the cabinet's top, the arm at full
+                            # stretch 7 mm short of the place point, and the fingers never opened)
 PANDA_WAIT = 10
 PANDA_ROLL = np.pi
 HANDLE_STANDOFF = 0.022    # m in front of a handle where the Panda's grip site closes (pads clear the face)
@@ -206,17 +209,22 @@ def _rim_grasp(core: Core, data, task, k, obj_pos, obj_mat, site_z):
     points = (obj_pos + local_pts @ obj_mat.T).reshape(-1, 3)                                       # [C, 3]
     normals = jnp.repeat(jnp.asarray(local_n) @ obj_mat.T, RIM_SLIDE, axis=0)                       # [C, 3]
     clear = _grasp_room(core, data, task, k, points, normals, site_z)
+    hand_clear = _grasp_room(core, data, task, k, points, normals, site_z, fingers=False)
     base = jnp.linalg.norm(points[:, :2] - jnp.asarray(core.spec.base_pos[:2]), axis=-1)
-    c = rim_choice(clear, base, jnp.repeat(task.slot_rim_walls[k], RIM_SLIDE))
+    c = rim_choice(clear, hand_clear, base, jnp.repeat(task.slot_rim_walls[k], RIM_SLIDE))
     return points[c], normals[c]
 
 
-def rim_choice(clear, base, allowed):
-    """Index of the rim pinch taken, from each candidate's room `clear` [C], horizontal distance from the robot's
-    base `base` [C] and whether its wall is allowed [C]: room up to RIM_CLEAR first, then the nearest the base no
-    nearer than REACH_MIN (each cm inside it counts as a mm of room lost)."""
+def rim_choice(clear, hand_clear, base, allowed):
+    """Index of the rim pinch taken, from each candidate's room `clear` [C] (hand box and open fingers), the hand
+    box's alone `hand_clear` [C] (>= clear), its horizontal distance from the robot's base `base` [C] and whether
+    its wall is allowed [C]: room up to RIM_CLEAR first, then the hand box's room (it tells apart pinches
+    whose fingers all have little: a bowl between a wine bottle, a plate and the cream cheese, where the one
+    nearest the base put the hand box against the bottle), then the nearest the base no nearer than REACH_MIN
+    (each cm inside it counts as a mm of room lost)."""
     reach = base + 10 * jnp.maximum(REACH_MIN - base, 0.0)
-    return jnp.argmax(jnp.where(allowed, 10 * jnp.minimum(clear, RIM_CLEAR) - reach, -jnp.inf))
+    score = 10 * jnp.minimum(clear, RIM_CLEAR) + jnp.minimum(hand_clear, RIM_CLEAR) - reach
+    return jnp.argmax(jnp.where(allowed, score, -jnp.inf))
 
 
 SLIDE_KEEP = 0.008           # m a slid grasp's finger pads keep from the object's end
@@ -490,7 +498,7 @@ def _world_action(core: Core, data, task, es, noise_scale):
         jnp.where(is_pick, ee[2] > travel - 0.02, manip_done),
         ~is_pick | ((xy_err < TOL_COARSE) & (jnp.abs(err[2]) < 0.02) & (jnp.abs(rot_err[2]) < 0.1)),
         ~is_pick | (dist < TOL_COARSE),
-        ~is_pick | (dist < TOL_FINE),
+        ~is_pick | (dist < TOL_FINE) | (is_panda & (es.counter >= PLACE_PATIENCE) & (dist < PLACE_NEAR)),
         es.counter >= wait,
         dist < TOL_COARSE,
         ee[2] > travel - 0.03,
@@ -519,7 +527,7 @@ def _world_action(core: Core, data, task, es, noise_scale):
     new = es.replace(
         stage=jnp.where(stage_done & ~done, es.stage + 1, es.stage),
         phase=jnp.where(stage_done, 0, next_phase),
-        counter=jnp.where((waiting & ~phase_done) | done | hold, es.counter + 1,
+        counter=jnp.where(((waiting | (es.phase == 6)) & ~phase_done) | done | hold, es.counter + 1,
                           jnp.where((es.phase == 1) & ~phase_done, es.counter, 0)),
         release=jnp.where(phase_done & (es.phase == 6), ee, es.release),
         key=key)
