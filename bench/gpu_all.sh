@@ -14,7 +14,7 @@ cd "$(dirname "$0")"
 nvidia-smi --query-gpu=name,memory.total,clocks.max.sm --format=csv > "$out/gpu.txt" 2>&1
 
 declare -A LIMIT=([inference]=560 [train_4layers]=560 [vlm_peer]=570 [train_components]=290 [train_frozen]=290
-                  [sim_224]=590 [sim_panda]=560 [panda_split]=420 [suite_tiny]=300 [suite_7b]=600)
+                  [sim_224]=590 [sim_panda]=560 [panda_split]=480 [suite_tiny]=300 [suite_7b]=600)
 declare -A CMD=(
   [inference]="python3 inference.py --variant=paper --batches=1,8 --components --budget_s=480 --iters=20"
   [train_4layers]="python3 train_step.py --variant=paper --llm_layers=4 --batch=32 --steps=5 --budget_s=450 --peak --profile_dir=$out/trace --variants=base,model.vlm.remat_policy=dots_with_no_batch_dims_saveable,model.attention=xla,model.vlm.remat=False"
@@ -23,7 +23,7 @@ declare -A CMD=(
   [train_frozen]="python3 train_step.py --variant=paper --freeze_vision --freeze_llm --batch=8 --steps=5 --budget_s=240 --variants=base,model.vlm.remat=False"
   [sim_224]="python3 sim.py --batch_sizes=256,1024,4096 --image_size=224 --steps=5 --repeats=3 --old_caster --clutter=120 --clutter_batch_sizes=1024 --sweep=16:8:256,8:4:256,16:4:512 --sweep_batch=1024 --out=$out/sim_224.json"
   [sim_panda]="python3 sim.py --batch_sizes=1024,4096 --image_size=224 --steps=5 --repeats=2 --robots=hand,panda --out=$out/sim_panda.json"
-  [panda_split]="python3 panda_step_split.py --worlds=64,256 --cones=pyramidal,elliptic --profile_dir=$out/panda_trace --out=$out/panda_split.json"
+  [panda_split]="python3 panda_step_split.py --worlds=64,256 --cones=pyramidal --profile_dir=$out/panda_trace --out=$out/panda_split.json"
   [suite_tiny]="python3 suite_eval.py --variant=tiny --batch=500"
   [suite_7b]="python3 suite_eval.py --variant=paper --batch=100"
 )
