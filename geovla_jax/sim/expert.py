@@ -202,9 +202,9 @@ def _rim_grasp(core: Core, data, task, k, obj_pos, obj_mat, site_z):
     the fingers closing along that wall's normal. Candidates are RIM_SLIDE points along each wall; the one taken
     is the nearest the base, but no nearer than REACH_MIN, among those with RIM_CLEAR of room (the hand box, long
     along the fingers' travel, from things that reach above its bottom; the open fingers, both sides of the wall,
-    from things that reach above their tips), failing that the one with the most room. Sliding along the wall
-    lets the hand box pass beside a tall neighbour (a wine bottle by a bowl) instead of giving that wall up.
-    Returns (point [3], normal [3])."""
+    from things that reach above their tips), failing that the one with the most room (rim_choice). Sliding
+    along the wall lets the hand box pass beside a tall neighbour (a wine bottle by a bowl) instead of giving
+    that wall up. Returns (point [3], normal [3])."""
     local_pts, local_n = rim_candidates(task.slot_rim[k])
     points = (obj_pos + local_pts @ obj_mat.T).reshape(-1, 3)                                       # [C, 3]
     normals = jnp.repeat(jnp.asarray(local_n) @ obj_mat.T, RIM_SLIDE, axis=0)                       # [C, 3]
@@ -218,10 +218,10 @@ def _rim_grasp(core: Core, data, task, k, obj_pos, obj_mat, site_z):
 def rim_choice(clear, hand_clear, base, allowed):
     """Index of the rim pinch taken, from each candidate's room `clear` [C] (hand box and open fingers), the hand
     box's alone `hand_clear` [C] (>= clear), its horizontal distance from the robot's base `base` [C] and whether
-    its wall is allowed [C]: room up to RIM_CLEAR first, then the hand box's room (it tells apart pinches
-    whose fingers all have little: a bowl between a wine bottle, a plate and the cream cheese, where the one
-    nearest the base put the hand box against the bottle), then the nearest the base no nearer than REACH_MIN
-    (each cm inside it counts as a mm of room lost)."""
+    its wall is allowed [C]. A weighted score: each cm of room (up to RIM_CLEAR) is worth 10 cm of distance, each
+    cm of the hand box's own room 1 cm (it tells apart pinches whose fingers all have little: a bowl between a
+    wine bottle, a plate and the cream cheese, where the one nearest the base put the hand box against the
+    bottle), and each cm nearer the base than REACH_MIN costs as much as a cm of room."""
     reach = base + 10 * jnp.maximum(REACH_MIN - base, 0.0)
     score = 10 * jnp.minimum(clear, RIM_CLEAR) + jnp.minimum(hand_clear, RIM_CLEAR) - reach
     return jnp.argmax(jnp.where(allowed, score, -jnp.inf))
