@@ -93,6 +93,10 @@ PLACE_NEAR = 0.02           # m before it lets go there (the wine bottle stood o
 PANDA_WAIT = 10
 PANDA_ROLL = np.pi
 HANDLE_STANDOFF = 0.022    # m in front of a handle where the Panda's grip site closes (pads clear the face)
+ELBOW_STRAIGHT = -0.25     # rad: joint 4 above this (its limit -0.07) is the arm near full stretch
+UNLOCK_RISE = 0.15         # m above the travel height a stretched arm may rise to bend its elbow
+DOOR_RADIUS = 0.1          # m: a hinge whose handle is farther than this from its axis is a door (the knob's: 0.038)
+DOOR_SETTLE = 0.06         # rad past its open threshold the Panda opens a door before letting go
 HAND_CLEARANCE = 0.025     # m: an object may reach this far above the Panda's grip site before it meets the
                            # hand box (0.031 m above the site), so tall objects are grasped near their top
 
@@ -386,30 +390,36 @@ def _world_action(core: Core, data, task, es, noise_scale):
     owner_mat = data.xmat[art.owner_body]
     axis = owner_mat @ art.axis
     opening = kind == layout.GOAL_OPEN
-    aim = jnp.where(opening, jnp.minimum(art.open_above + OPEN_MARGIN, art.hi - 0.005), art.lo - 0.03)
-    slide_wp = handle + axis * jnp.clip(aim - aq, -0.05, 0.05)
     anchor = data.xpos[abody]
     radius = jnp.maximum(jnp.linalg.norm((handle - anchor) - axis * jnp.dot(handle - anchor, axis)), 1e-3)
+    # A door's handle stands far from its hinge (a knob's lever tip is near its axis): its front turns with it.
+    door = ~art.slide & (radius > DOOR_RADIUS) & is_panda      # (the hand's reports were made without this)
+    # A door let go of settles back a little (the microwave's by 0.02 rad, to just below its open threshold).
+    open_to = art.open_above + jnp.where(door, DOOR_SETTLE, 0.0)
+    aim = jnp.where(opening, jnp.minimum(open_to + OPEN_MARGIN, art.hi - 0.005), art.lo - 0.03)
+    slide_wp = handle + axis * jnp.clip(aim - aq, -0.05, 0.05)
     turn = jnp.clip(aim - aq, -TURN_STEP, TURN_STEP)
     turn = jnp.clip(turn, -0.06 / radius, 0.06 / radius)
     hinge_wp = anchor + _rotate(handle - anchor, axis, turn)
     manip_wp = jnp.where(art.slide, slide_wp, hinge_wp)
+    face_mat = jnp.where(door, data.xmat[abody], owner_mat)
     if is_panda:
         # The Panda's fingers collide: reach a handle from HANDLE_STANDOFF in front of it (the connect that
         # holds it keeps that offset, env.py), and move the site by where the handle should go next.
-        handle_reach = handle + HANDLE_STANDOFF * (owner_mat @ jnp.array([0.0, -1.0, 0.0]))
+        handle_reach = handle + HANDLE_STANDOFF * (face_mat @ jnp.array([0.0, -1.0, 0.0]))
         manip_wp = ee + (manip_wp - handle)
     else:
         handle_reach = handle
-    manip_done = jnp.where(opening, aq > art.open_above, aq < art.closed_below)
+    manip_done = jnp.where(opening, aq > open_to, aq < art.closed_below)
     art_held = data.eq_active[art.eq] if len(idx.art_eq) else jnp.array(False)
 
     # --- orientation: fingers across the object / handle, then the object turned to its destination
     obj_yaw = _yaw(obj_mat)
-    grip_yaw = jnp.where(is_pick, obj_yaw, _yaw(owner_mat))
-    # With the Panda, a drawer's handle is taken with the fingers closing along the drawer's front (both pads
-    # in front of it), a walled object's with them closing across its wall.
-    along_front = ~is_pick & art.slide & is_panda
+    grip_yaw = jnp.where(is_pick, obj_yaw, _yaw(face_mat))
+    # With the Panda, a drawer's or a door's handle is taken with the fingers closing along its front (both pads
+    # in front of it: closing across it put the inner finger on the microwave's top), a walled object's with
+    # them closing across its wall.
+    along_front = ~is_pick & (art.slide | door) & is_panda
     q7 = q[idx.robot.arm_qpos[6]] if is_panda else None
     # The Panda's fingers travel along its grip site's x (in yaw), as _slide_grasp chose for a solid (an oblong
     # across its narrow side: the footprint's y, x being the long axis, objects.py); the hand's wider opening
@@ -514,6 +524,14 @@ def _world_action(core: Core, data, task, es, noise_scale):
         hold = (is_pick & (es.phase == 1) & (xy_err > DESCENT_XY_TOL) & (err[2] < 0) & (err[2] > -DESCENT_HOLD)
                 & (es.counter < DESCENT_HOLD_STEPS))
         trans = trans.at[2].set(jnp.where(hold, 0.0, trans[2]))
+        # A straight elbow is OSC_POSE's singular posture: with the hand held upright below the wrist, a pull
+        # toward the base presses the elbow into its limit, and a bowl grasped 0.73 m out stayed there. Rising
+        # alone, up to UNLOCK_RISE above the travel height, bends it; the way in is open after that.
+        straight = q[idx.robot.arm_qpos[3]] > ELBOW_STRAIGHT
+        inward = jnp.dot(err[:2], ee[:2] - jnp.asarray(core.spec.base_pos[:2])) < 0
+        unlock = (is_pick & (es.phase >= 3) & (es.phase <= 5) & straight & inward
+                  & (ee[2] < travel + UNLOCK_RISE))
+        trans = jnp.where(unlock, jnp.array([0.0, 0.0, 1.0]), trans)
     rot = jnp.clip(rot_err / ACTION_SCALE[3:], -1, 1)
     action = jnp.concatenate([trans, rot]) + noise
     action = jnp.where(waiting, action * jnp.array([1, 1, 1, 0, 0, 0]), action)
