@@ -117,7 +117,7 @@ def test_a_rim_pinch_is_the_nearest_the_base_outside_the_arms_inner_reach_and_ro
     """Pinches near the base (the black bowl on the stove): those inside REACH_MIN (where the arm folds onto joint
     4's limit) lose to the nearest one outside it; with every one inside, the least inside is taken; with every
     one outside, simply the nearest; one with room beats one without, wherever it is; and where the fingers lack
-    room at every wall, the hand box's room counts too."""
+    room at every wall, the hand box's room counts too, more than its distance."""
     base = jnp.array([0.24, 0.30, 0.34, 0.37])               # four candidates' distances from the base
     room = jnp.full(4, expert.RIM_CLEAR)
     allowed = jnp.ones(4, bool)
@@ -136,6 +136,9 @@ def test_a_rim_pinch_is_the_nearest_the_base_outside_the_arms_inner_reach_and_ro
     assert choice(cramped, far, hand=cramped) == 0                               # no roomier hand box: nearest
     assert choice(cramped, far, hand=jnp.array([0.0, 0.0, 0.035, 0.019])) == 2   # the roomy hand box
     assert choice(jnp.zeros(4), far, hand=jnp.zeros(4)) == 0
+    # the bowl between the wine bottle and the open top drawer (libero_goal 3): no finger room anywhere; the
+    # nearest wall put the hand box on the drawer, a wall 2.7 cm farther leaves it 1.7 cm
+    assert choice(jnp.zeros(2), jnp.array([0.523, 0.55]), ok=jnp.ones(2, bool), hand=jnp.array([0.0, 0.017])) == 1
 
 
 OBLONG = sorted(name for name, model in objects.CATEGORIES.items()

@@ -109,6 +109,7 @@ FINGER_HALF = 0.0105        # m: a finger's half width across the travel
 FINGER_DEPTH = 0.0094       # m the fingertips reach below the grip site
 PAD_SPAN = (-0.0044, 0.0116)  # m: the finger pads' extent in height about the grip site (panda.py's pad boxes)
 RIM_CLEAR = 0.03            # m of clearance around the hand that counts as free
+HAND_ROOM_WEIGHT = 3.0      # cm of distance from the base a cm of the hand box's own room is worth (rim_choice)
 RIM_SLIDE = 5               # grasp points per wall, spread along it
 RIM_END = 0.026             # m the outermost point keeps from the wall's end (mid-plane of the wall across):
                             # the finger's half width, that wall's half thickness and the descent's tolerance
@@ -223,11 +224,12 @@ def rim_choice(clear, hand_clear, base, allowed):
     """Index of the rim pinch taken, from each candidate's room `clear` [C] (hand box and open fingers), the hand
     box's alone `hand_clear` [C] (>= clear), its horizontal distance from the robot's base `base` [C] and whether
     its wall is allowed [C]. A weighted score: each cm of room (up to RIM_CLEAR) is worth 10 cm of distance, each
-    cm of the hand box's own room 1 cm (it tells apart pinches whose fingers all have little: a bowl between a
-    wine bottle, a plate and the cream cheese, where the one nearest the base put the hand box against the
-    bottle), and each cm nearer the base than REACH_MIN costs as much as a cm of room."""
+    cm of the hand box's own room HAND_ROOM_WEIGHT cm (it tells apart pinches whose fingers all have little: a
+    bowl between a wine bottle, a plate and the cream cheese, where the one nearest the base put the hand box
+    against the bottle; the bowl between the bottle and the open top drawer, where it rested on the drawer),
+    and each cm nearer the base than REACH_MIN costs as much as a cm of room."""
     reach = base + 10 * jnp.maximum(REACH_MIN - base, 0.0)
-    score = 10 * jnp.minimum(clear, RIM_CLEAR) + jnp.minimum(hand_clear, RIM_CLEAR) - reach
+    score = 10 * jnp.minimum(clear, RIM_CLEAR) + HAND_ROOM_WEIGHT * jnp.minimum(hand_clear, RIM_CLEAR) - reach
     return jnp.argmax(jnp.where(allowed, score, -jnp.inf))
 
 
