@@ -173,20 +173,26 @@ OPEN_FINGERS_ALONG = np.array([-FINGER_SPAN[1], -FINGER_SPAN[0], FINGER_SPAN[0],
 OPEN_FINGERS_ACROSS = np.array([-FINGER_HALF, FINGER_HALF])
 
 
-def _grasp_room(core: Core, data, task, k, points, normals, site_z, fingers: bool = True, skip_body=-1):
-    """[C] clearance of the Panda's hand box (long along the fingers' travel, `normals` [C, 3]) with its grip
-    site at `points` [C, 3] and height `site_z`, from the things that reach above its bottom, and (`fingers`) of
-    the open fingers from those that reach above their tips; slot `k` (the object taken or held) and the body
-    `skip_body` (a destination) not counted."""
+def _grasp_rooms(core: Core, data, task, k, points, normals, site_z, skip_body=-1):
+    """([C] clearance of the Panda's hand box, [C] that and the open fingers' together): the hand box long along
+    the fingers' travel (`normals` [C, 3]), its grip site at `points` [C, 3] and height `site_z`, from the things
+    that reach above its bottom, the open fingers from those that reach above their tips; slot `k` (the object
+    taken or held) and the body `skip_body` (a destination) not counted."""
     X = len(core.spec.fixtures)
     bodies, pos, mat, half, height, there = _entities(core, data, task)
     there = there & (jnp.arange(pos.shape[0]) != X + task.slot_obj[k]) & (bodies != skip_body)
     top = pos[:, 2] + height
-    clear = room(pos, mat, half, there & (top > site_z + HAND_FLOOR - 0.01), points, normals, HAND_ALONG, HAND_ACROSS)
-    if fingers:
-        clear = jnp.minimum(clear, room(pos, mat, half, there & (top > site_z - FINGER_DEPTH), points, normals,
-                                        OPEN_FINGERS_ALONG, OPEN_FINGERS_ACROSS))
-    return clear
+    hand = room(pos, mat, half, there & (top > site_z + HAND_FLOOR - 0.01), points, normals, HAND_ALONG, HAND_ACROSS)
+    fingers = room(pos, mat, half, there & (top > site_z - FINGER_DEPTH), points, normals,
+                   OPEN_FINGERS_ALONG, OPEN_FINGERS_ACROSS)
+    return hand, jnp.minimum(hand, fingers)
+
+
+def _grasp_room(core: Core, data, task, k, points, normals, site_z, fingers: bool = True, skip_body=-1):
+    """[C] clearance of the hand box and (`fingers`) the open fingers (_grasp_rooms; under jit the part not
+    returned is not computed)."""
+    hand, both = _grasp_rooms(core, data, task, k, points, normals, site_z, skip_body)
+    return both if fingers else hand
 
 
 def rim_candidates(rim):
@@ -213,8 +219,7 @@ def _rim_grasp(core: Core, data, task, k, obj_pos, obj_mat, site_z):
     local_pts, local_n = rim_candidates(task.slot_rim[k])
     points = (obj_pos + local_pts @ obj_mat.T).reshape(-1, 3)                                       # [C, 3]
     normals = jnp.repeat(jnp.asarray(local_n) @ obj_mat.T, RIM_SLIDE, axis=0)                       # [C, 3]
-    clear = _grasp_room(core, data, task, k, points, normals, site_z)
-    hand_clear = _grasp_room(core, data, task, k, points, normals, site_z, fingers=False)
+    hand_clear, clear = _grasp_rooms(core, data, task, k, points, normals, site_z)
     base = jnp.linalg.norm(points[:, :2] - jnp.asarray(core.spec.base_pos[:2]), axis=-1)
     c = rim_choice(clear, hand_clear, base, jnp.repeat(task.slot_rim_walls[k], RIM_SLIDE))
     return points[c], normals[c]
@@ -530,7 +535,7 @@ def _world_action(core: Core, data, task, es, noise_scale):
         # toward the base presses the elbow into its limit, and a bowl grasped 0.73 m out stayed there. Rising
         # alone, up to UNLOCK_RISE above the travel height, bends it; the way in is open after that.
         straight = q[idx.robot.arm_qpos[3]] > ELBOW_STRAIGHT
-        inward = jnp.dot(err[:2], ee[:2] - jnp.asarray(core.spec.base_pos[:2])) < 0
+        inward = jnp.dot(err[:2], ee[:2] - base[:2]) < 0
         unlock = (is_pick & (es.phase >= 3) & (es.phase <= 5) & straight & inward
                   & (ee[2] < travel + UNLOCK_RISE))
         trans = jnp.where(unlock, jnp.array([0.0, 0.0, 1.0]), trans)
