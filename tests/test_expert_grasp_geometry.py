@@ -225,3 +225,66 @@ def test_the_clearance_counts_moving_parts_where_mujoco_puts_their_colliding_geo
             np.testing.assert_allclose(np.abs(local[:, :2]).max(0), half[e], atol=1e-5)
             np.testing.assert_allclose(local[:, 2].max(), height[e], atol=1e-5)
     assert counted == {"KITCHEN_SCENE5": 3, "KITCHEN_SCENE6": 0}
+
+
+def test_a_drawer_handle_is_taken_along_its_bar_where_the_hand_box_clears_a_bottle_all_the_way_in():
+    """libero_90 22 (close the bottom drawer): a wine bottle stands beside the open drawer's handle. The hand box,
+    long along the handle bar, taken at the bar's centre would overlap the bottle's footprint; the reach chosen
+    slides along the bar, away from the bottle, until the box clears it at every point of the way the drawer
+    still has to go. That point is beyond GRASP_RADIUS of the handle's centre but within it of the bar, as the
+    env measures a handle grasp. With the bottle out of the way the centre is taken."""
+    env = env_lib.make_env("libero_90", image_size=32, robot="panda")
+    core = env.core_of("KITCHEN_SCENE4")
+    tables, _ = env.task_tables("KITCHEN_SCENE4")
+    task = jax.tree.map(lambda v: jnp.asarray(v[0]), tables)
+    model, arts = copy.deepcopy(core.model), core.arts
+    cabinet = int(arts.owner_body[0])
+    yaw = 0.4
+    model.body_pos[cabinet] = (0.05, 0.25, 0.0)
+    model.body_quat[cabinet] = (np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2))
+    model.body_pos[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "wine_rack_1")] = (1.5, 1.0, 0.0)   # away
+    body = {n: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, n) for n in ("akita_black_bowl_1", "wine_bottle_1")}
+    bottle = model.body_mocapid[body["wine_bottle_1"]]      # objects a task does not move are mocap bodies
+    bottle_half = 0.0355                                     # its footprint's half side (task.ent_half)
+    a = 2                                                    # the bottom drawer, opened 0.15 m
+    data = mujoco.MjData(model)
+    data.mocap_pos[model.body_mocapid[body["akita_black_bowl_1"]]] = (1.5, 2.0, 0.0)
+    data.mocap_quat[bottle] = model.body_quat[cabinet]
+    data.qpos[arts.qpos[a]] = 0.15
+    travel_left = (arts.lo[a] - 0.03 - 0.15) * np.asarray(arts.axis[a])      # closing, in the cabinet's frame
+
+    def reach_with_bottle_at(along, out):
+        mujoco.mj_kinematics(model, data)
+        rot = data.xmat[cabinet].reshape(3, 3)
+        handle = data.xpos[arts.body[a]] + data.xmat[arts.body[a]].reshape(3, 3) @ arts.handle[a]
+        data.mocap_pos[bottle] = handle + rot @ np.array([along, -out, 0.0]) - np.array([0, 0, handle[2]])
+        mujoco.mj_kinematics(model, data)
+        state = types.SimpleNamespace(xpos=jnp.asarray(data.xpos), xmat=jnp.asarray(data.xmat.reshape(-1, 3, 3)))
+        reach = expert._handle_reach(core, state, task, int(arts.body[a]), jnp.asarray(handle), jnp.asarray(rot),
+                                     float(arts.handle_span[a]), jnp.asarray(rot @ travel_left))
+        return np.asarray(reach), handle, rot
+
+    def hand_box_meets_bottle(slide, bottle_local, rot):
+        for t in np.linspace(0.0, 1.0, 11):
+            centre = np.array([slide, -expert.HANDLE_STANDOFF + t * travel_left[1]])
+            gap = np.abs(centre - bottle_local) - (np.asarray(expert.HAND_HALF) + bottle_half)
+            if (gap < 0).all():
+                return True
+        return False
+
+    # The bottle's centre 11.5 cm along the bar from the handle, 3 cm toward the cabinet (beside the handle), or
+    # 8 cm (clear of the hand box where it takes the handle, in its way as the drawer closes).
+    for out in (0.03, 0.08):
+        reach, handle, rot = reach_with_bottle_at(-0.115, -out)
+        local = rot.T @ (reach - handle)
+        np.testing.assert_allclose(local[1:], (-expert.HANDLE_STANDOFF, 0.0), atol=1e-6)
+        assert hand_box_meets_bottle(0.0, np.array([-0.115, out]), rot)         # the centre would meet it
+        assert local[0] > 0 and not hand_box_meets_bottle(local[0], np.array([-0.115, out]), rot)
+        bars = jnp.asarray(rot[:, :1].T)
+        site, centre = jnp.asarray(reach), jnp.asarray(handle[None])
+        assert np.linalg.norm(reach - handle) > env_lib.GRASP_RADIUS
+        span = jnp.asarray([arts.handle_span[a]])
+        assert float(env_lib.handle_distance(site, centre, bars, span)[0]) < env_lib.GRASP_RADIUS
+
+    reach, handle, rot = reach_with_bottle_at(-0.4, 0.3)     # far off
+    np.testing.assert_allclose(rot.T @ (reach - handle), (0.0, -expert.HANDLE_STANDOFF, 0.0), atol=1e-6)

@@ -57,6 +57,14 @@ _NO_BOX = ((0.0, 0.0, 0.0), (0.0, 0.0), 0.0)
 _INERT = fixtures.Articulation("slide", (0, 0, 0), (1, 0, 0), (0, 0), (), (0, 0, 0), 0.0, 0.0, (0, 0))
 
 
+def handle_distance(site, handles, bars, spans):
+    """[A] distance from the Panda's grip site [3] to each handle's bar: to its nearest point within `spans` [A]
+    either side of the handle point [A, 3] along the bar's direction [A, 3] (anywhere along a drawer's handle
+    bar is within reach, not only its centre)."""
+    along = jnp.clip(jnp.sum((site - handles) * bars, -1), -spans, spans)
+    return jnp.linalg.norm(handles + along[:, None] * bars - site, axis=-1)
+
+
 def _parts_box(art: fixtures.Articulation):
     """(centre (x, y, 0), half (x, y), top) of the box around an articulated part's colliding boxes, in its frame:
     an open drawer reaches out of its fixture's footprint, and the Panda's fingers meet its colliding boxes (its
@@ -90,6 +98,7 @@ class Articulations:
     axis: np.ndarray          # [A, 3] joint axis
     slide: np.ndarray         # [A] bool prismatic (a drawer), else a hinge (a door, a knob)
     handle: np.ndarray        # [A, 3] grasp point in the moving body's frame
+    handle_span: np.ndarray   # [A] m either side of it, along that frame's x, the Panda may take the handle at
     lo: np.ndarray            # [A] joint range
     hi: np.ndarray            # [A]
     open_above: np.ndarray    # [A] Open / TurnOn holds above this joint value
@@ -173,6 +182,7 @@ class Core:
         return Articulations(
             pos=col(lambda m: m.pos).reshape(-1, 3), axis=col(lambda m: m.axis).reshape(-1, 3),
             slide=col(lambda m: m.kind == "slide", bool), handle=col(lambda m: m.handle).reshape(-1, 3),
+            handle_span=col(lambda m: m.handle_span),
             lo=col(lambda m: m.range[0]), hi=col(lambda m: m.range[1]),
             open_above=col(lambda m: m.open_above), closed_below=col(lambda m: m.closed_below),
             owner_body=np.array([idx.fixture_body[fixture_names.index(n[0])] if n else 0 for n in names], np.int32),
@@ -292,7 +302,7 @@ class Core:
         if len(idx.art_eq):
             ab = idx.art_body
             handles = self.handle_points(data)
-            dist = jnp.linalg.norm(handles - site_pos, axis=-1)
+            dist = handle_distance(site_pos, handles, data.xmat[ab][:, :, 0], self.arts.handle_span)
             active = data.eq_active[idx.art_eq]
             nearest = jnp.argmin(dist)
             new = jnp.where(active.any(), active,

@@ -93,6 +93,8 @@ PLACE_NEAR = 0.02           # m before it lets go there (the wine bottle stood o
 PANDA_WAIT = 10
 PANDA_ROLL = np.pi
 HANDLE_STANDOFF = 0.022    # m in front of a handle where the Panda's grip site closes (pads clear the face)
+HANDLE_BACKOFF = 0.05     # m the Panda backs off a fixture's face after letting go of its handle
+HANDLE_SLIDE = 5           # grasp points spread along a handle bar (its handle_span)
 ELBOW_STRAIGHT = -0.25     # rad: joint 4 above this (its limit -0.07) is the arm near full stretch
 UNLOCK_RISE = 0.15         # m above the travel height a stretched arm may rise to bend its elbow
 DOOR_RADIUS = 0.1          # m: a hinge whose handle is farther than this from its axis is a door (the knob's: 0.038)
@@ -177,10 +179,13 @@ def _grasp_rooms(core: Core, data, task, k, points, normals, site_z, skip_body=-
     """([C] clearance of the Panda's hand box, [C] that and the open fingers' together): the hand box long along
     the fingers' travel (`normals` [C, 3]), its grip site at `points` [C, 3] and height `site_z`, from the things
     that reach above its bottom, the open fingers from those that reach above their tips; slot `k` (the object
-    taken or held) and the body `skip_body` (a destination) not counted."""
+    taken or held; None: none) and the body `skip_body` (a destination, a drawer taken by its handle) not
+    counted."""
     X = len(core.spec.fixtures)
     bodies, pos, mat, half, height, there = _entities(core, data, task)
-    there = there & (jnp.arange(pos.shape[0]) != X + task.slot_obj[k]) & (bodies != skip_body)
+    there = there & (bodies != skip_body)
+    if k is not None:
+        there = there & (jnp.arange(pos.shape[0]) != X + task.slot_obj[k])
     top = pos[:, 2] + height
     hand = room(pos, mat, half, there & (top > site_z + HAND_FLOOR - 0.01), points, normals, HAND_ALONG, HAND_ACROSS)
     fingers = room(pos, mat, half, there & (top > site_z - FINGER_DEPTH), points, normals,
@@ -276,6 +281,24 @@ def _slide_grasp(core: Core, data, task, k, grasp, length, half, ee_yaw):
     score = jnp.where(ok, score, -jnp.inf)
     c = jnp.argmax(score)
     return points[c], yaw[c], score[c]
+
+
+def _handle_reach(core: Core, data, task, body, handle, face_mat, span, travel_left):
+    """Where the Panda's grip site takes a handle: HANDLE_STANDOFF in front of it (`face_mat`'s -y: the fixture's
+    or the door's front), at one of HANDLE_SLIDE points along its bar (the moving `body`'s x, +-`span`). The one
+    taken gives the hand box, long along the bar, the most room summed over the way the handle still has to go
+    (`travel_left` [3]), the centre on a tie: its end rested on a wine bottle beside the bottom drawer's handle,
+    7 mm above it, and the grasp never closed; taken at the centre, it met the bottle halfway in. Room is
+    counted up to RIM_CLEAR at each point (at a closed drawer's end the cabinet leaves every point little)."""
+    reach = handle + HANDLE_STANDOFF * (face_mat @ jnp.array([0.0, -1.0, 0.0]))
+    bar = data.xmat[body][:, 0]
+    slide = jnp.linspace(-1.0, 1.0, HANDLE_SLIDE) * span
+    reaches = reach + slide[:, None] * bar                                                          # [S, 3]
+    sweep = (reaches[None] + jnp.linspace(0.0, 1.0, 3)[:, None, None] * travel_left).reshape(-1, 3)
+    rooms = _grasp_room(core, data, task, None, sweep, jnp.broadcast_to(bar, sweep.shape), handle[2], False,
+                        skip_body=body)
+    score = jnp.minimum(rooms, RIM_CLEAR).reshape(3, HANDLE_SLIDE).sum(0) - 0.1 * jnp.abs(slide)
+    return reaches[jnp.argmax(score)]
 
 
 TURN_IN_PLACE = 0.3        # rad: a carried object's alignment turn larger than this is made before moving on
@@ -413,7 +436,8 @@ def _world_action(core: Core, data, task, es, noise_scale):
     if is_panda:
         # The Panda's fingers collide: reach a handle from HANDLE_STANDOFF in front of it (the connect that
         # holds it keeps that offset, env.py), and move the site by where the handle should go next.
-        handle_reach = handle + HANDLE_STANDOFF * (face_mat @ jnp.array([0.0, -1.0, 0.0]))
+        travel_left = jnp.where(art.slide, aim - aq, 0.0) * axis
+        handle_reach = _handle_reach(core, data, task, abody, handle, face_mat, art.handle_span, travel_left)
         manip_wp = ee + (manip_wp - handle)
     else:
         handle_reach = handle
@@ -472,7 +496,10 @@ def _world_action(core: Core, data, task, es, noise_scale):
         turn_first = (es.phase == 4) & (jnp.abs(align_goal - ee_rpy[2]) > TURN_IN_PLACE)
     else:
         turn_first = jnp.array(False)
-    yaw_goal = jnp.where(es.phase <= 2, grip_goal + es.rot_bias[2], jnp.where(carrying, align_goal, ee_rpy[2]))
+    # The Panda keeps its grip's yaw while it pulls or pushes a drawer: the connect holds a point, and a handle
+    # taken off its centre turned the hand box into the drawer above.
+    gripping = (es.phase <= 2) | ((es.phase == 3) & art.slide & ~is_pick & is_panda)
+    yaw_goal = jnp.where(gripping, grip_goal + es.rot_bias[2], jnp.where(carrying, align_goal, ee_rpy[2]))
 
     # --- waypoints per phase
     target = jnp.where(is_pick, grasp, handle_reach)
@@ -487,7 +514,12 @@ def _world_action(core: Core, data, task, es, noise_scale):
         pre_retreat = es.release + (pre - place)
     else:
         pre_retreat = pre
-    retreat = jnp.where(is_pick, pre_retreat, handle_reach + jnp.array([0.0, 0.0, 0.06]))
+    let_go = handle_reach + jnp.array([0.0, 0.0, 0.06])
+    if is_panda:
+        # Back off the fixture's face as well as up: rising straight from a closed drawer's handle, the hand box
+        # met the cabinet's top board, which overhangs the drawer fronts.
+        let_go = let_go + HANDLE_BACKOFF * (face_mat @ jnp.array([0.0, -1.0, 0.0]))
+    retreat = jnp.where(is_pick, pre_retreat, let_go)
     stay = lambda p: jnp.where(is_pick, p, ee)  # noqa: E731  (phases 4-6 are pick-and-place only)
     approach, carry_to = above(target, travel), above(jnp.where(turn_first, ee, pre), travel)
     if is_panda:   # up first, then across (the way's height may rise at a new stage)

@@ -21,6 +21,7 @@ import numpy as np
 from geovla_jax.sim.objects import Part, Region, _rgb
 
 FRONT = np.array([0.0, -1.0, 0.0])
+HANDLE_BAR = 0.04               # m: half length of a cabinet drawer's handle bar
 
 
 @dataclasses.dataclass(frozen=True)
@@ -35,6 +36,7 @@ class Articulation:
     closed_below: float         # Close / TurnOff when q < this
     open_init: tuple            # q range for an initial (Open ...) / (Turnon ...)
     damping: float = 5.0
+    handle_span: float = 0.0    # m either side of `handle`, along the child frame's x, the Panda may take it at
 
 
 @dataclasses.dataclass(frozen=True)
@@ -66,10 +68,10 @@ def _cabinet(width, depth, height, wood, handle_rgba, levels=("top_region", "mid
         ix, iy = hx - 2 * board - 0.004, hy - 0.015           # tray interior half extents
         drawer_parts = (Part((ix, iy, 0.005), (0, 0.005, 0.005), light, collide=True),
                         Part((hx - 0.003, 0.008, level_h / 2 - 0.004), (0, -hy + 0.002, level_h / 2), light),
-                        Part((0.04, 0.012, 0.008), (0, -hy - 0.016, level_h / 2 + 0.01), handle_rgba))
+                        Part((HANDLE_BAR, 0.012, 0.008), (0, -hy - 0.016, level_h / 2 + 0.01), handle_rgba))
         arts[name] = Articulation("slide", pos=(0, 0, z0), axis=tuple(FRONT), range=(0.0, 0.18), parts=drawer_parts,
                                   handle=(0, -hy - 0.02, level_h / 2 + 0.01), open_above=0.14, closed_below=0.005,
-                                  open_init=(0.14, 0.16), damping=8.0)
+                                  open_init=(0.14, 0.16), damping=8.0, handle_span=HANDLE_BAR - 0.012)
         room = 0.5 * (level_h - 0.02)
         regions[name] = Region((0, 0.005, 0.01 + room), (ix - 0.005, iy - 0.005, room), place=(0, -iy + 0.07, 0.01))
         region_body[name] = name
