@@ -113,6 +113,31 @@ def test_a_square_turn_keeps_joint_7_inside_its_soft_limit_when_it_can():
             assert abs((turn - delta) / (np.pi / 2) - round((turn - delta) / (np.pi / 2))) < 1e-5   # same look
 
 
+def test_a_square_turn_gives_up_the_nearest_site_when_the_hand_box_would_meet_a_board_there():
+    """A bowl held by its wall (the hand box long along the wall's normal, as the fingers travel) put into a
+    drawer whose cabinet faces the base, the cabinet's top board 5 cm past the bowl's centre: held by the wall
+    toward the base (the nearest site) the hand box reaches 5.7 cm past the centre, into the board's footprint.
+    With the hand box's room counted (expert.room, the clearance the expert measures) the turn taken leaves it
+    clear, held by a side wall; without it, the nearest site is taken."""
+    base, dest = np.array([-0.66, 0.0, 0.0]), np.array([-0.1, 0.05, 0.0])
+    carry = np.array([0.0, -0.045, 0.02])                        # held by its -y wall: the fingers travel along y
+    board = (jnp.array([[-0.1 + 0.05 + 0.1, 0.05, 0.0]]), jnp.eye(3)[None], jnp.array([[0.1, 0.2]]))
+
+    def room_at(site_xy, turns):
+        yaws = np.pi / 2 + turns
+        normals = jnp.stack([jnp.cos(yaws), jnp.sin(yaws), jnp.zeros_like(yaws)], -1)
+        points = jnp.concatenate([site_xy, jnp.zeros((turns.shape[0], 1))], -1)
+        return expert.room(*board, jnp.array([True]), points, normals, expert.HAND_ALONG, expert.HAND_ACROSS)
+
+    nearest = float(expert._square_turn(0.0, 0.0, carry, dest, base))
+    np.testing.assert_allclose(_site_after(nearest, carry, dest), dest[:2] - (0.045, 0.0), atol=1e-6)
+    assert float(room_at(jnp.asarray(_site_after(nearest, carry, dest))[None], jnp.array([nearest]))[0]) == 0.0
+    turn = float(expert._square_turn(0.0, 0.0, carry, dest, base, room_at))
+    site = _site_after(turn, carry, dest)
+    assert abs(site[0] - dest[0]) < 1e-6                         # a side wall
+    assert float(room_at(jnp.asarray(site)[None], jnp.array([turn]))[0]) > 0.01
+
+
 def test_a_rim_pinch_is_the_nearest_the_base_outside_the_arms_inner_reach_and_room_comes_first():
     """Pinches near the base (the black bowl on the stove): those inside REACH_MIN (where the arm folds onto joint
     4's limit) lose to the nearest one outside it; with every one inside, the least inside is taken; with every

@@ -317,16 +317,21 @@ def _turn(delta, period, q7):
     return options[jnp.argmin(cost)]
 
 
-def _square_turn(delta, q7, carry, dest, base):
+def _square_turn(delta, q7, carry, dest, base, room_at=None):
     """The turn that aligns a square footprint held by the Panda (a bowl, a plate): any of `delta`'s quarter-turn
     equivalents looks the same, and a walled object held by its wall turns about the grip site, so the one chosen
     leaves the grip site nearest the base when the object stands at `dest` (a far wall grasp placed far off is
-    out of the arm's reach), with joint 7 inside WRIST_SOFT_LIMIT and, other things equal, the shorter turn."""
+    out of the arm's reach), with joint 7 inside WRIST_SOFT_LIMIT and, other things equal, the shorter turn.
+    `room_at(site_xy [5, 2], turns [5])` -> [5], if given, is the hand box's room there, turned so: each cm short
+    of RIM_CLEAR costs 10 cm (a bowl put into the top drawer with the hand box long toward the cabinet met its
+    top board, which overhangs the drawer)."""
     options = _wrap(delta, np.pi / 2) + np.pi / 2 * jnp.arange(-2, 3)
     c, s = jnp.cos(options), jnp.sin(options)
     site_xy = dest[:2] + jnp.stack([c * carry[0] - s * carry[1], s * carry[0] + c * carry[1]], -1)
     cost = (jnp.linalg.norm(site_xy - base[:2], axis=-1) + 0.02 * jnp.abs(options)
             + 10.0 * jnp.maximum(jnp.abs(q7 - options) - WRIST_SOFT_LIMIT, 0.0))
+    if room_at is not None:
+        cost = cost + 10.0 * jnp.maximum(RIM_CLEAR - room_at(site_xy, options), 0.0)
     return options[jnp.argmin(cost)]
 
 
@@ -465,7 +470,13 @@ def _world_action(core: Core, data, task, es, noise_scale):
     # which keeps the wrist's turns short; the hand keeps its half-turn alignment (its reports were made so).
     if is_panda:
         base = jnp.asarray(core.spec.base_pos, jnp.float32)
-        square_turn = _square_turn(d_yaw - obj_yaw, q7, carry, dest, base)
+
+        def square_room(site_xy, turns):
+            yaws = ee_rpy[2] + turns
+            points = jnp.concatenate([site_xy, jnp.full((turns.shape[0], 1), place[2])], -1)
+            dirs = jnp.stack([jnp.cos(yaws), jnp.sin(yaws), jnp.zeros_like(yaws)], -1)
+            return _grasp_room(core, data, task, k, points, dirs, place[2], False, skip_body=dbody)
+        square_turn = _square_turn(d_yaw - obj_yaw, q7, carry, dest, base, square_room)
     else:
         square_turn = 0.0
     align_goal = ee_rpy[2] + jnp.where(square, square_turn, _turn(d_yaw - obj_yaw, np.pi, q7))
