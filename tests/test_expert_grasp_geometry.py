@@ -285,8 +285,9 @@ def test_a_drawer_handle_is_taken_along_its_bar_where_the_hand_box_clears_a_bott
         data.mocap_pos[bottle] = handle + rot @ np.array([along, -out, 0.0]) - np.array([0, 0, handle[2]])
         mujoco.mj_kinematics(model, data)
         state = types.SimpleNamespace(xpos=jnp.asarray(data.xpos), xmat=jnp.asarray(data.xmat.reshape(-1, 3, 3)))
-        reach = expert._handle_reach(core, state, task, int(arts.body[a]), jnp.asarray(handle), jnp.asarray(rot),
-                                     float(arts.handle_span[a]), jnp.asarray(rot @ travel_left))
+        reach = expert._handle_reach(core, state, task, int(arts.body[a]), jnp.asarray(handle),
+                                     jnp.asarray(-rot[:, 1]), float(arts.handle_span[a]),
+                                     jnp.asarray(rot @ travel_left))
         return np.asarray(reach), handle, rot
 
     def hand_box_meets_bottle(slide, bottle_local, rot):

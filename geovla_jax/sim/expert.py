@@ -283,14 +283,15 @@ def _slide_grasp(core: Core, data, task, k, grasp, length, half, ee_yaw):
     return points[c], yaw[c], score[c]
 
 
-def _handle_reach(core: Core, data, task, body, handle, face_mat, span, travel_left):
-    """Where the Panda's grip site takes a handle: HANDLE_STANDOFF in front of it (`face_mat`'s -y: the fixture's
-    or the door's front), at one of HANDLE_SLIDE points along its bar (the moving `body`'s x, +-`span`). The one
-    taken gives the hand box, long along the bar, the most room summed over the way the handle still has to go
-    (`travel_left` [3]), the centre on a tie: its end rested on a wine bottle beside the bottom drawer's handle,
-    7 mm above it, and the grasp never closed; taken at the centre, it met the bottle halfway in. Room is
-    counted up to RIM_CLEAR at each point (at a closed drawer's end the cabinet leaves every point little)."""
-    reach = handle + HANDLE_STANDOFF * (face_mat @ jnp.array([0.0, -1.0, 0.0]))
+def _handle_reach(core: Core, data, task, body, handle, face_out, span, travel_left):
+    """Where the Panda's grip site takes a handle: HANDLE_STANDOFF in front of it (along `face_out` [3], out of
+    the fixture's or the door's front), at one of HANDLE_SLIDE points along its bar (the moving `body`'s x,
+    +-`span`). The one taken gives the hand box, long along the bar, the most room summed over the way the handle
+    still has to go (`travel_left` [3]), the centre on a tie: its end rested on a wine bottle beside the bottom
+    drawer's handle, 7 mm above it, and the grasp never closed; taken at the centre, it met the bottle halfway
+    in. Room is counted up to RIM_CLEAR at each point (at a closed drawer's end the cabinet leaves every point
+    little)."""
+    reach = handle + HANDLE_STANDOFF * face_out
     bar = data.xmat[body][:, 0]
     slide = jnp.linspace(-1.0, 1.0, HANDLE_SLIDE) * span
     reaches = reach + slide[:, None] * bar                                                          # [S, 3]
@@ -438,11 +439,12 @@ def _world_action(core: Core, data, task, es, noise_scale):
     hinge_wp = anchor + _rotate(handle - anchor, axis, turn)
     manip_wp = jnp.where(art.slide, slide_wp, hinge_wp)
     face_mat = jnp.where(door, data.xmat[abody], owner_mat)
+    face_out = face_mat @ jnp.array([0.0, -1.0, 0.0])         # out of the fixture's (the door's) front
     if is_panda:
         # The Panda's fingers collide: reach a handle from HANDLE_STANDOFF in front of it (the connect that
         # holds it keeps that offset, env.py), and move the site by where the handle should go next.
         travel_left = jnp.where(art.slide, aim - aq, 0.0) * axis
-        handle_reach = _handle_reach(core, data, task, abody, handle, face_mat, art.handle_span, travel_left)
+        handle_reach = _handle_reach(core, data, task, abody, handle, face_out, art.handle_span, travel_left)
         manip_wp = ee + (manip_wp - handle)
     else:
         handle_reach = handle
@@ -529,7 +531,7 @@ def _world_action(core: Core, data, task, es, noise_scale):
     if is_panda:
         # Back off the fixture's face as well as up: rising straight from a closed drawer's handle, the hand box
         # met the cabinet's top board, which overhangs the drawer fronts.
-        let_go = let_go + HANDLE_BACKOFF * (face_mat @ jnp.array([0.0, -1.0, 0.0]))
+        let_go = let_go + HANDLE_BACKOFF * face_out
     retreat = jnp.where(is_pick, pre_retreat, let_go)
     stay = lambda p: jnp.where(is_pick, p, ee)  # noqa: E731  (phases 4-6 are pick-and-place only)
     approach, carry_to = above(target, travel), above(jnp.where(turn_first, ee, pre), travel)

@@ -21,7 +21,8 @@ import numpy as np
 from geovla_jax.sim.objects import Part, Region, _rgb
 
 FRONT = np.array([0.0, -1.0, 0.0])
-HANDLE_BAR = 0.04               # m: half length of a cabinet drawer's handle bar
+HANDLE_BAR = 0.04               # m: half length of a cabinet drawer's handle bar (its handle_span keeps 1.2 cm
+                                # from the ends: a finger's half width, 1.05 cm, stays on the bar)
 
 
 @dataclasses.dataclass(frozen=True)
