@@ -50,6 +50,32 @@ def test_expert_picks_and_places_by_friction_alone(rollout):
     assert (rollout["held_lift"] > 0.08).all(), rollout["held_lift"]
 
 
+def test_a_solid_near_the_base_is_lifted_with_the_hand_leaning_out(rollout):
+    """The soup can 0.26 m from the base (nearer than expert.TILT_REACH), square-on and turned: held upright
+    over it, the wrist sits so near the shoulder that joint 4 comes to its folded limit and the descent stalls
+    above the can (nothing was lifted before the lean). Leaning the hand about the fingers' travel sets the
+    wrist out from the shoulder, and the can is taken and lifted."""
+    env, core = rollout["env"], rollout["core"]
+    idx, state = core.index, rollout["state0"]
+    k = int(state.task.goal_slot[0, 0])
+    a, body = int(idx.slot_qpos[k]), int(idx.slot_body[k])
+    base = np.asarray(core.spec.base_pos)
+    qpos = np.array(state.data.qpos)
+    for w, (angle, yaw) in enumerate([(0.4, 0.0), (-0.4, 0.8)][:len(INITS)]):
+        qpos[w, a:a + 2] = base[:2] + 0.26 * np.array([np.cos(angle), np.sin(angle)])
+        qpos[w, a + 3:a + 7] = (np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2))
+    state = state.replace(data=state.data.replace(qpos=jax.numpy.asarray(qpos)))
+    es, act = expert.init(jax.random.PRNGKey(1), len(INITS)), expert.policy(core)
+    held_fn = jax.jit(jax.vmap(lambda d, t: predicates.held(d, idx, t)))
+    z0, lift = np.asarray(state.data.xpos[:, body, 2]), np.zeros(len(INITS))
+    for _ in range(70):
+        action, es = act(state, es)
+        state = env.step(state, action)
+        held = np.asarray(held_fn(state.data, state.task))[:, k]
+        lift = np.maximum(lift, np.where(held, np.asarray(state.data.xpos[:, body, 2]) - z0, 0.0))
+    assert (lift > 0.1).all(), lift
+
+
 def test_reset_matches_libero_and_observations_are_in_the_base_frame(rollout):
     core, obs = rollout["core"], rollout["first"]
     spec = core.spec

@@ -99,6 +99,12 @@ ELBOW_STRAIGHT = -0.25     # rad: joint 4 above this (its limit -0.07) is the ar
 UNLOCK_RISE = 0.15         # m above the travel height a stretched arm may rise to bend its elbow
 DOOR_RADIUS = 0.1          # m: a hinge whose handle is farther than this from its axis is a door (the knob's: 0.038)
 DOOR_SETTLE = 0.06         # rad past its open threshold the Panda opens a door before letting go
+TILT_MAX = 0.3             # rad the Panda's hand leans (about its fingers' travel, so the pads stay square to
+TILT_REACH = 0.36          # what they pinch) with its grip site this near the base (m, horizontal) ...
+TILT_RAMP = 0.04           # ... rising from 0 over this much nearer: the wrist stands out from the shoulder.
+                           # Upright there, joint 4 sat at its folded limit, a descent stalled (the salad dressing,
+                           # 0.24 m out) or the arm drifted along its self-motion into joints 5 and 6's limits
+                           # (the red mug, 0.31 m out)
 HAND_CLEARANCE = 0.025     # m: an object may reach this far above the Panda's grip site before it meets the
                            # hand box (0.031 m above the site), so tall objects are grasped near their top
 
@@ -547,7 +553,14 @@ def _world_action(core: Core, data, task, es, noise_scale):
     dist = jnp.linalg.norm(err)
     xy_err = jnp.linalg.norm(err[:2])
 
-    rot_goal = jnp.stack([es.rot_bias[0] + (PANDA_ROLL if is_panda else 0.0), es.rot_bias[1], yaw_goal])
+    roll_goal = es.rot_bias[0] + (PANDA_ROLL if is_panda else 0.0)
+    if is_panda:
+        radial = ee[:2] - base[:2]
+        out = radial / jnp.maximum(jnp.linalg.norm(radial), 1e-6)
+        need = jnp.clip((TILT_REACH - jnp.linalg.norm(radial)) / TILT_RAMP, 0.0, 1.0)
+        # a roll of phi past pi moves the wrist by 0.21 sin(phi) along the site's y: lean it outward
+        roll_goal = roll_goal + jnp.where(solid & ~done, TILT_MAX * need * jnp.dot(ee_rot[:2, 1], out), 0.0)
+    rot_goal = jnp.stack([roll_goal, es.rot_bias[1], yaw_goal])
     # Yaw goals are the site's yaw plus a chosen turn, which may exceed half a turn (to spare joint 7 or to end
     # nearer the base): its error is that turn, not wrapped (wrapping would send a turn of pi either way).
     rot_err = _wrap(rot_goal - ee_rpy, 2 * np.pi).at[2].set(yaw_goal - ee_rpy[2])
