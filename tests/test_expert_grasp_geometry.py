@@ -216,11 +216,11 @@ def _corners(model, data, g, signs):
 def test_the_clearance_counts_moving_parts_where_mujoco_puts_their_colliding_geoms():
     """Every drawer of a scene is one more box in expert._entities (an open drawer reaches out of its cabinet's
     footprint). With the parts opened and the fixtures turned, each of its colliding geoms, as MuJoCo's kinematics
-    places it, lies inside its box, and the box is no larger than they are; a part with no colliding geom (the
-    microwave's door) is not counted."""
+    places it, lies inside its box, and the box is no larger than they are (the microwave's door, which turns, as
+    well); a part with no colliding geom (the stove's knob) is not counted."""
     env = env_lib.make_env("libero_90", image_size=32, robot="panda")
     counted = {}
-    for scene_name in ("KITCHEN_SCENE5", "KITCHEN_SCENE6"):       # a cabinet's three drawers; a microwave's door
+    for scene_name in ("KITCHEN_SCENE5", "KITCHEN_SCENE6", "KITCHEN_SCENE3"):   # drawers; a door; a stove's knob
         core = env.core_of(scene_name)
         tables, _ = env.task_tables(scene_name)
         task = jax.tree.map(lambda v: jnp.asarray(v[0]), tables)
@@ -249,7 +249,7 @@ def test_the_clearance_counts_moving_parts_where_mujoco_puts_their_colliding_geo
             local = (corners - pos[e]) @ mat[e]
             np.testing.assert_allclose(np.abs(local[:, :2]).max(0), half[e], atol=1e-5)
             np.testing.assert_allclose(local[:, 2].max(), height[e], atol=1e-5)
-    assert counted == {"KITCHEN_SCENE5": 3, "KITCHEN_SCENE6": 0}
+    assert counted == {"KITCHEN_SCENE5": 3, "KITCHEN_SCENE6": 1, "KITCHEN_SCENE3": 0}
 
 
 def test_a_drawer_handle_is_taken_along_its_bar_where_the_hand_box_clears_a_bottle_all_the_way_in():

@@ -76,6 +76,28 @@ def test_a_solid_near_the_base_is_lifted_with_the_hand_leaning_out(rollout):
     assert (lift > 0.1).all(), lift
 
 
+def test_the_microwave_door_is_pushed_shut_with_nothing_holding_its_handle():
+    """libero_90 33 (close the microwave): pulled by its handle, 0.24 m from the hinge, the door stopped at 0.29 rad
+    with the arm at full stretch. The Panda pushes it shut instead, the hand box's side on the door's face
+    (which collides) halfway out to the handle, and the handle's connect never switches on."""
+    env = env_lib.make_env("libero_90", image_size=32, robot="panda")
+    state = env.reset(jax.random.PRNGKey(0), [33, 33], [0, 1])
+    core = env.core_of(state.scene)
+    eq, door_q = int(core.arts.eq[0]), int(core.arts.qpos[0])
+    assert (np.asarray(state.data.qpos)[:, door_q] > 1.3).all()             # LIBERO's init: the door open
+    es, act = expert.init(jax.random.PRNGKey(1), 2), expert.policy(core)
+    success, connected = np.zeros(2, bool), np.zeros(2, bool)
+    for _ in range(140):
+        action, es = act(state, es)
+        state = env.step(state, action)
+        connected |= np.asarray(state.data.eq_active)[:, eq]
+        success |= np.asarray(env.success(state))
+        if success.all():
+            break
+    assert success.all() and not connected.any(), (success, connected)
+    assert (np.asarray(state.data.qpos)[:, door_q] < core.arts.closed_below[0]).all()
+
+
 def test_reset_matches_libero_and_observations_are_in_the_base_frame(rollout):
     core, obs = rollout["core"], rollout["first"]
     spec = core.spec

@@ -69,7 +69,7 @@ def _parts_box(art: fixtures.Articulation):
     """(centre (x, y, 0), half (x, y), top) of the box around an articulated part's colliding boxes, in its frame:
     an open drawer reaches out of its fixture's footprint, and the Panda's fingers meet its colliding boxes (its
     front and handle are visual; counting them took away every pinch of a bowl below an open drawer's front).
-    None without colliding boxes (the microwave's door, a knob)."""
+    None without colliding boxes (a knob)."""
     parts = [p for p in art.parts if p.collide]
     if not parts:
         return None

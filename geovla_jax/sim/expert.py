@@ -99,6 +99,8 @@ ELBOW_STRAIGHT = -0.25     # rad: joint 4 above this (its limit -0.07) is the ar
 UNLOCK_RISE = 0.15         # m above the travel height a stretched arm may rise to bend its elbow
 DOOR_RADIUS = 0.1          # m: a hinge whose handle is farther than this from its axis is a door (the knob's: 0.038)
 DOOR_SETTLE = 0.06         # rad past its open threshold the Panda opens a door before letting go
+PUSH_AT = 0.5              # of a door's handle radius from its hinge: where the Panda pushes it shut (its face)
+PUSH_DROP = 0.06           # m below the handle's height the Panda's grip site pushes (the hand box under the top)
 TILT_MAX = 0.3             # rad the Panda's hand leans (about its fingers' travel, so the pads stay square to
 TILT_REACH = 0.36          # what they pinch) with its grip site this near the base (m, horizontal) ...
 TILT_RAMP = 0.04           # ... rising from 0 over this much nearer: the wrist stands out from the shoulder.
@@ -110,6 +112,7 @@ HAND_CLEARANCE = 0.025     # m: an object may reach this far above the Panda's g
 
 
 HAND_HALF = panda.HAND_BOX_HALF[:2]   # m: the Panda hand box's half extents along / across the fingers' travel
+PUSH_STANDOFF = HAND_HALF[1] + 0.025   # m off a door's face the Panda's site comes down to push it
 HAND_FLOOR = panda.GRIP_SITE_Z - panda.HAND_BOX_POS[2] - panda.HAND_BOX_HALF[2]   # m from the grip site up to
                                                                                  # the hand box's bottom (0.031)
 FINGER_SPAN = (0.04, 0.066)  # m from the grip site along the travel: the open fingers' inner and outer faces
@@ -441,8 +444,7 @@ def _world_action(core: Core, data, task, es, noise_scale):
     aim = jnp.where(opening, jnp.minimum(open_to + OPEN_MARGIN, art.hi - 0.005), art.lo - 0.03)
     slide_wp = handle + axis * jnp.clip(aim - aq, -0.05, 0.05)
     turn = jnp.clip(aim - aq, -TURN_STEP, TURN_STEP)
-    turn = jnp.clip(turn, -0.06 / radius, 0.06 / radius)
-    hinge_wp = anchor + _rotate(handle - anchor, axis, turn)
+    hinge_wp = anchor + _rotate(handle - anchor, axis, jnp.clip(turn, -0.06 / radius, 0.06 / radius))
     manip_wp = jnp.where(art.slide, slide_wp, hinge_wp)
     face_mat = jnp.where(door, data.xmat[abody], owner_mat)
     face_out = face_mat @ jnp.array([0.0, -1.0, 0.0])         # out of the fixture's (the door's) front
@@ -452,8 +454,21 @@ def _world_action(core: Core, data, task, es, noise_scale):
         travel_left = jnp.where(art.slide, aim - aq, 0.0) * axis
         handle_reach = _handle_reach(core, data, task, abody, handle, face_out, art.handle_span, travel_left)
         manip_wp = ee + (manip_wp - handle)
+        # A door is pushed shut by the hand box's side on its face, PUSH_AT of the way out to its handle: pulled by
+        # the handle (0.24 m from the microwave's hinge), the arm came to full stretch at 0.29 rad, short of closed.
+        push = door & ~opening
+        # It comes down PUSH_STANDOFF off the face (nearer, the hand box landed on the door's top edge), and
+        # pushes with the site's way led past the face by the turn still to go.
+        face_y = art.part_centre[1] - art.part_half[1]
+        push_at = lambda off: data.xmat[abody] @ jnp.stack([PUSH_AT * art.handle[0], face_y - off,  # noqa: E731
+                                                            art.handle[2] - PUSH_DROP])
+        on_face = push_at(HAND_HALF[1])
+        push_turn = jnp.clip(turn, -0.06 / jnp.linalg.norm(on_face[:2]), 0.06 / jnp.linalg.norm(on_face[:2]))
+        handle_reach = jnp.where(push, anchor + push_at(PUSH_STANDOFF), handle_reach)
+        manip_wp = jnp.where(push, anchor + _rotate(on_face, axis, push_turn), manip_wp)
     else:
         handle_reach = handle
+        push = jnp.array(False)
     manip_done = jnp.where(opening, aq > open_to, aq < art.closed_below)
     art_held = data.eq_active[art.eq] if len(idx.art_eq) else jnp.array(False)
 
@@ -515,9 +530,10 @@ def _world_action(core: Core, data, task, es, noise_scale):
         turn_first = (es.phase == 4) & (jnp.abs(align_goal - ee_rpy[2]) > TURN_IN_PLACE)
     else:
         turn_first = jnp.array(False)
-    # The Panda keeps its grip's yaw while it pulls or pushes a drawer: the connect holds a point, and a handle
-    # taken off its centre turned the hand box into the drawer above.
-    gripping = (es.phase <= 2) | ((es.phase == 3) & art.slide & ~is_pick & is_panda)
+    # The Panda keeps its grip's yaw while it pulls or pushes a drawer (the connect holds a point, and a handle
+    # taken off its centre turned the hand box into the drawer above), and turns it with a door it opens or
+    # pushes shut: the hand box, long along the door's face, met the face with its end as the door turned.
+    gripping = (es.phase <= 2) | ((es.phase == 3) & (art.slide | door) & ~is_pick & is_panda)
     yaw_goal = jnp.where(gripping, grip_goal + es.rot_bias[2], jnp.where(carrying, align_goal, ee_rpy[2]))
 
     # --- waypoints per phase
@@ -604,7 +620,7 @@ def _world_action(core: Core, data, task, es, noise_scale):
     action = jnp.where(done, jnp.concatenate([jnp.zeros(6), jnp.array([-1.0])]), action)
 
     next_phase = jnp.where(phase_done, es.phase + 1, es.phase)
-    lost = (es.phase >= 3) & (es.phase <= 6) & ~jnp.where(is_pick, held, art_held)
+    lost = (es.phase >= 3) & (es.phase <= 6) & ~jnp.where(is_pick, held, art_held | push)   # a push holds nothing
     next_phase = jnp.where(lost, 0, next_phase)
     stage_done = phase_done & (es.phase == N_PHASES - 1)
     new = es.replace(

@@ -105,7 +105,8 @@ def _microwave():
              Part((0.03, 0.002, 0.05), (hx - 0.04, -hy - 0.001, 0.14), dark))
     door_w = w - 0.08
     door = Articulation("hinge", pos=(-hx, -hy - 0.006, 0.0), axis=(0, 0, -1), range=(0.0, 2.1),
-                        parts=(Part((door_w / 2, 0.006, h / 2 - 0.01), (door_w / 2, 0, h / 2), _rgb(0.25, 0.25, 0.28)),
+                        parts=(Part((door_w / 2, 0.006, h / 2 - 0.01), (door_w / 2, 0, h / 2), _rgb(0.25, 0.25, 0.28),
+                                    collide=True),
                                Part((door_w / 2 - 0.03, 0.0065, h / 2 - 0.04), (door_w / 2 - 0.01, 0, h / 2), dark),
                                Part((0.008, 0.015, 0.05), (door_w - 0.02, -0.02, h / 2), _rgb(0.6, 0.6, 0.62))),
                         handle=(door_w - 0.02, -0.03, h / 2), open_above=1.3, closed_below=0.02,
