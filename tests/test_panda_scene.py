@@ -4,6 +4,7 @@ mapped to LIBERO's, observations in the robot's base frame."""
 import json
 
 import jax
+import mujoco
 import numpy as np
 import pytest
 
@@ -73,6 +74,51 @@ def test_a_solid_near_the_base_is_lifted_with_the_hand_leaning_out(rollout):
         state = env.step(state, action)
         held = np.asarray(held_fn(state.data, state.task))[:, k]
         lift = np.maximum(lift, np.where(held, np.asarray(state.data.xpos[:, body, 2]) - z0, 0.0))
+    assert (lift > 0.1).all(), lift
+
+
+def test_a_low_solid_hemmed_in_by_a_tall_neighbour_is_pushed_clear_then_lifted(rollout):
+    """The butter (libero_object 6) with the basket's footprint set 1.2 cm inside the reach of the hand box, which is
+    long along the fingers' travel, across the butter's narrow side; the basket is too wide for a slid or slanted
+    pinch to escape it. The expert keeps the hand box off footprints (LIBERO's basket walls collide; here only its
+    floor does), and where a tall neighbour stands so (the book beside the porcelain mug, libero_90 81-83) the hand
+    box landed on its rim and the descent stalled. The Panda first pushes the butter away with its closed fingers,
+    then takes and lifts it. In the second world the basket stands 6 cm farther off: nothing is pushed."""
+    env, core = rollout["env"], rollout["core"]
+    idx, m = core.index, core.model
+    state = env.reset(jax.random.PRNGKey(0), [6, 6], [0, 1])
+    k = int(state.task.goal_slot[0, 0])
+    body = int(idx.slot_body[k])
+    basket = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "basket_1")
+    mocap = int(m.body_mocapid[basket])
+    butter = np.asarray(state.data.xpos[:, body])
+    # The butter lies long along x (its pinch closes along y); the hand box reaches 0.102 m along y from the grip
+    # site, the basket's half depth is 0.085 m.
+    assert np.allclose(np.asarray(state.data.xmat[:, body, 0, 0]), 1.0, atol=1e-3)
+    mocap_pos = np.array(state.data.mocap_pos)
+    for w, off in enumerate((0.102 + 0.085 - 0.012, 0.102 + 0.085 + 0.06)):
+        mocap_pos[w, mocap, :2] = butter[w, :2] + np.array([0.0, off])
+    state = state.replace(data=state.data.replace(mocap_pos=jax.numpy.asarray(mocap_pos)))
+    hold = np.zeros((2, 7), np.float32)
+    hold[:, 6] = -1.0
+    state = env.step(state, hold)                    # poses of the moved basket before the expert looks
+    es, act = expert.init(jax.random.PRNGKey(1), 2), expert.policy(core)
+    held_fn = jax.jit(jax.vmap(lambda d, t: predicates.held(d, idx, t)))
+    pushed, lift = np.zeros(2, bool), np.zeros(2)
+    y0 = np.asarray(state.data.xpos[:, body, 1])
+    moved_before_held = np.zeros(2)
+    for _ in range(170):
+        action, es = act(state, es)
+        state = env.step(state, action)
+        pushed |= np.asarray(es.nudge) > 0
+        held = np.asarray(held_fn(state.data, state.task))[:, k]
+        pos = np.asarray(state.data.xpos[:, body])
+        lift = np.maximum(lift, np.where(held, pos[:, 2] - butter[:, 2], 0.0))
+        moved_before_held = np.where(held | (lift > 0), moved_before_held, np.abs(pos[:, 1] - y0))
+        if (lift > 0.1).all():
+            break
+    assert pushed.tolist() == [True, False], pushed
+    assert moved_before_held[0] > 0.02, moved_before_held      # pushed away from the basket before the pinch
     assert (lift > 0.1).all(), lift
 
 

@@ -13,7 +13,9 @@ from the front (inside the microwave, under a shelf board); phases 4-6 are skipp
 Grasp points: a slot object's (its category's), a drawer or door handle, the knob's lever tip. Travel
 height clears the tallest static thing in the scene with the carried object. A grasp that did not
 take (or an object lost on the way) sends the stage back to phase 0; a stage whose row already holds
-is skipped, and after the last stage a row that does not hold is done again. Diversity comes from
+is skipped, and after the last stage a row that does not hold is done again. With the Panda, a low
+solid whose pinch leaves the hand box no room beside a tall neighbour is first pushed clear by the closed
+fingers while phase 0 holds (ExpertState.nudge, _nudge_plan). Diversity comes from
 per-episode noise (travel height, grasp offset, orientation wobble) and Gaussian action noise, all
 drawn from the expert's rng.
 """
@@ -51,6 +53,12 @@ class ExpertState:
     rot_bias: jax.Array    # [N, 3] roll/pitch/yaw wobble (noise)
     release: jax.Array     # [N, 3] where the grip site let the object go (the Panda opens and backs off from there)
     key: jax.Array         # [N, 2] per-world rng
+    nudge: jax.Array       # [N] the Panda's push of a solid clear of a neighbour (0 none, 1 above, 2 down, 3 push,
+                           # 4 up)
+    nudged: jax.Array      # [N] bool: this stage's object was pushed once (it is not pushed again)
+    nudge_from: jax.Array  # [N, 3] where the push's closed fingers come down beside the object
+    nudge_to: jax.Array    # [N, 3] where the grip site ends the push
+    nudge_yaw: jax.Array   # [N] the push's yaw of the fingers' travel (across the push)
 
 
 def init(rng, n: int, noise: float = 1.0) -> ExpertState:
@@ -61,7 +69,9 @@ def init(rng, n: int, noise: float = 1.0) -> ExpertState:
         offset=noise * jax.random.uniform(k2, (n, 3), minval=-0.003, maxval=0.003) * jnp.array([1, 1, 0.5]),
         rot_bias=noise * jax.random.uniform(k3, (n, 3), minval=-0.08, maxval=0.08),
         release=jnp.zeros((n, 3)),
-        key=jax.random.split(k4, n))
+        key=jax.random.split(k4, n),
+        nudge=jnp.zeros(n, jnp.int32), nudged=jnp.zeros(n, bool),
+        nudge_from=jnp.zeros((n, 3)), nudge_to=jnp.zeros((n, 3)), nudge_yaw=jnp.zeros(n))
 
 
 def _yaw(xmat):
@@ -252,6 +262,21 @@ def rim_choice(clear, hand_clear, base, allowed):
     return jnp.argmax(jnp.where(allowed, score, -jnp.inf))
 
 
+NUDGE_BELOW = 0.003          # m: a solid whose best pinch leaves the hand box less room than this is pushed first
+NUDGE_ROOM = 0.012           # m of room (hand box and open fingers) the pinch must have after the push
+NUDGE_STEPS = np.array([0.02, 0.03, 0.04, 0.05, 0.06])   # m the push may move the object, the least that works
+NUDGE_SHIFTS = np.array([0.0, 0.015, -0.015, 0.03, -0.03, 0.045, -0.045])   # m the push may come off the face's
+                             # centre (the hand box, long across the push, kept off the caddy beside the book), the
+NUDGE_OVERHANG = 0.012       # closed fingers (+-0.026 m across the push) reaching at most this past the face's end
+NUDGE_GAP = 0.008            # m between the closed fingers and the object's face where the push comes down
+NUDGE_PUSHER_ROOM = 0.002    # m the pushing hand box (long across the push) keeps from everything else
+NUDGE_TOP_CLEAR = 0.01       # m the pushing hand box's bottom keeps above the object's top
+NUDGE_LEAN = 0.3             # rad the pushing hand leans over the object (about the fingers' travel), which takes
+NUDGE_LEAN_ROOM = 0.009      # m the hand box's bottom edge back from the neighbour behind it (the mug 11 cm off)
+NUDGE_PATIENCE = 40          # control steps the push's last 6 cm down, and the push, may take before the pinch
+                             # is tried from where the object got to
+NUDGE_XY_TOL = 0.004         # m: the push's descent waits over its start for the xy error to fall below this
+
 SLIDE_KEEP = 0.008           # m a slid grasp's finger pads keep from the object's end
 SLANTS = np.array([0.0, -0.3, 0.3, -0.6, 0.6])   # rad the fingers' travel may turn off an oblong's narrow axis
 MAX_PINCH = 0.072            # m: the widest chord the open fingers (0.08 m) take, with room to spare
@@ -290,6 +315,44 @@ def _slide_grasp(core: Core, data, task, k, grasp, length, half, ee_yaw):
     score = jnp.where(ok, score, -jnp.inf)
     c = jnp.argmax(score)
     return points[c], yaw[c], score[c]
+
+
+def _nudge_plan(core: Core, data, task, k, grasp, pinch_yaw, obj_pos, obj_mat, half, top, push_z):
+    """Whether and how the Panda pushes solid `k` before pinching it: the hand box, long along the fingers'
+    travel, meets a tall neighbour in line with the pinch (the book beside the porcelain mug: it rested on the
+    mug's rim, 3.5 cm above the book), and no slide or slant of the pinch escapes it. The push moves the object
+    along the pinch's travel (yaw `pinch_yaw`), by the least of NUDGE_STEPS after which the pinch at the moved
+    grasp point has NUDGE_ROOM, with the closed fingers coming down NUDGE_GAP off its face at height `push_z`,
+    at most NUDGE_SHIFTS off the face's centre, and the hand box (turned across the push) clear of the rest at
+    both ends of the push. Only a low object is pushed: the hand box, over it, clears its top (`top`, above its
+    origin `obj_pos`), and the push stays below its half extent along the push (with friction about 1, a push
+    higher than that tips it over instead of sliding it). Returns (whether to push, the pusher's start [3], its
+    end [3], its yaw)."""
+    n = jnp.stack([jnp.cos(pinch_yaw), jnp.sin(pinch_yaw), 0.0])
+    t = jnp.stack([-n[1], n[0], 0.0])
+    hand_room, _ = _grasp_rooms(core, data, task, k, grasp[None], n[None], grasp[2])
+    extent = jnp.abs(n @ obj_mat[:, 0]) * half[0] + jnp.abs(n @ obj_mat[:, 1]) * half[1]   # along the push
+    face = jnp.abs(t @ obj_mat[:, 0]) * half[0] + jnp.abs(t @ obj_mat[:, 1]) * half[1]     # the face's half length
+    S, F = len(NUDGE_STEPS), len(NUDGE_SHIFTS)
+    sign = jnp.repeat(jnp.array([1.0, -1.0]), S * F)
+    step = jnp.tile(jnp.repeat(jnp.asarray(NUDGE_STEPS, jnp.float32), F), 2)
+    shift = jnp.tile(jnp.asarray(NUDGE_SHIFTS, jnp.float32), 2 * S)
+    way = sign[:, None] * n[None]                                                             # [C, 3]
+    pinch_at = grasp[None] + step[:, None] * way
+    pinch_room = _grasp_room(core, data, task, k, pinch_at, jnp.broadcast_to(n, pinch_at.shape), grasp[2])
+    start = grasp[None] - (extent + FINGER_HALF + NUDGE_GAP) * way + shift[:, None] * t[None]
+    start = start.at[:, 2].set(push_z)
+    end = start + (step + NUDGE_GAP)[:, None] * way
+    across = jnp.broadcast_to(t, start.shape)
+    lean = NUDGE_LEAN_ROOM * way                      # the leaning hand box stands that much nearer the object
+    room_start = _grasp_room(core, data, task, k, start + lean, across, push_z, False)
+    room_end = _grasp_room(core, data, task, k, end + lean, across, push_z, False)
+    ok = ((pinch_room >= NUDGE_ROOM) & (room_start > NUDGE_PUSHER_ROOM) & (room_end > NUDGE_PUSHER_ROOM)
+          & (jnp.abs(shift) <= face + NUDGE_OVERHANG))
+    c = jnp.argmin(jnp.where(ok, step + 0.5 * jnp.abs(shift), jnp.inf))
+    height = push_z - obj_pos[2]
+    low = (top < height + HAND_FLOOR - NUDGE_TOP_CLEAR) & (height < extent)
+    return (hand_room[0] < NUDGE_BELOW) & low & ok.any(), start[c], end[c], pinch_yaw + np.pi / 2
 
 
 def _handle_reach(core: Core, data, task, body, handle, face_out, span, travel_left):
@@ -356,6 +419,7 @@ def _world_action(core: Core, data, task, es, noise_scale):
         ee = q[idx.arm_qpos[:3]]
         ee_rpy = jnp.stack([q[idx.arm_qpos[5]], q[idx.arm_qpos[4]], q[idx.arm_qpos[3]]])
     wait = PANDA_WAIT if is_panda else WAIT
+    stage_in = es.stage
     n_goals = jnp.sum(task.goal_kind != layout.GOAL_NONE)
     # Closed loop over the rows: a stage whose row already holds is skipped when it starts, and once every
     # stage ran, a row that does not hold (a knob turned back, an object that fell) is done again.
@@ -484,6 +548,21 @@ def _world_action(core: Core, data, task, es, noise_scale):
     # across its narrow side: the footprint's y, x being the long axis, objects.py); the hand's wider opening
     # takes either side.
     solid = is_pick & is_panda & ~use_rim
+    if is_panda:
+        # A solid the hand box cannot come down to (a tall neighbour in line with the pinch) is pushed clear first,
+        # once per stage, by the closed fingers (_nudge_plan); the plan is kept while it runs (the object moves).
+        push_z = obj_pos[2] + jnp.clip(0.55 * top, 0.014, 0.03)
+        want, push_from, push_to, push_yaw = _nudge_plan(core, data, task, k, grasp, pinch_yaw, obj_pos, obj_mat,
+                                                         half, top, push_z)
+        begin = solid & ~held & ~done & (es.phase == 0) & (es.nudge == 0) & ~es.nudged & want
+        es = es.replace(nudge=jnp.where(begin, 1, es.nudge),
+                        nudge_from=jnp.where(begin, push_from, es.nudge_from),
+                        nudge_to=jnp.where(begin, push_to, es.nudge_to),
+                        nudge_yaw=jnp.where(begin, push_yaw, es.nudge_yaw),
+                        counter=jnp.where(begin, 0, es.counter))
+        nudging = (es.nudge > 0) & ~done
+    else:
+        nudging = jnp.array(False)
     grip_goal = ee_rpy[2] + jnp.where(is_pick & use_rim, _turn(rim_yaw - ee_rpy[2], np.pi, q7),
                                       jnp.where(along_front, _turn(grip_yaw - ee_rpy[2], np.pi, q7),
                                                 jnp.where(solid, _turn(pinch_yaw - ee_rpy[2], np.pi, q7),
@@ -535,6 +614,9 @@ def _world_action(core: Core, data, task, es, noise_scale):
     # pushes shut: the hand box, long along the door's face, met the face with its end as the door turned.
     gripping = (es.phase <= 2) | ((es.phase == 3) & (art.slide | door) & ~is_pick & is_panda)
     yaw_goal = jnp.where(gripping, grip_goal + es.rot_bias[2], jnp.where(carrying, align_goal, ee_rpy[2]))
+    if is_panda:
+        yaw_goal = jnp.where(nudging, ee_rpy[2] + _turn(es.nudge_yaw - ee_rpy[2], np.pi, q7) + es.rot_bias[2],
+                             yaw_goal)
 
     # --- waypoints per phase
     target = jnp.where(is_pick, grasp, handle_reach)
@@ -565,6 +647,9 @@ def _world_action(core: Core, data, task, es, noise_scale):
                      stay(carry_to), stay(pre), stay(place),
                      jnp.where(is_pick, opened_at, ee), retreat, lift])
     wp = wps[es.phase]
+    if is_panda:
+        nudge_wps = jnp.stack([ee, above(es.nudge_from, travel), es.nudge_from, es.nudge_to, above(ee, travel)])
+        wp = jnp.where(nudging, nudge_wps[es.nudge], wp)
     err = wp - ee
     dist = jnp.linalg.norm(err)
     xy_err = jnp.linalg.norm(err[:2])
@@ -576,6 +661,10 @@ def _world_action(core: Core, data, task, es, noise_scale):
         need = jnp.clip((TILT_REACH - jnp.linalg.norm(radial)) / TILT_RAMP, 0.0, 1.0)
         # a roll of phi past pi moves the wrist by 0.21 sin(phi) along the site's y: lean it outward
         roll_goal = roll_goal + jnp.where(solid & ~done, TILT_MAX * need * jnp.dot(ee_rot[:2, 1], out), 0.0)
+        # a pushing hand leans its wrist the way it pushes (its hand box over the object, off what is behind it)
+        push_way = es.nudge_to[:2] - es.nudge_from[:2]
+        push_way = push_way / jnp.maximum(jnp.linalg.norm(push_way), 1e-6)
+        roll_goal = roll_goal + jnp.where(nudging & (es.nudge >= 2), NUDGE_LEAN * jnp.dot(ee_rot[:2, 1], push_way), 0.0)
     rot_goal = jnp.stack([roll_goal, es.rot_bias[1], yaw_goal])
     # Yaw goals are the site's yaw plus a chosen turn, which may exceed half a turn (to spare joint 7 or to end
     # nearer the base): its error is that turn, not wrapped (wrapping would send a turn of pi either way).
@@ -595,14 +684,28 @@ def _world_action(core: Core, data, task, es, noise_scale):
         ee[2] > travel - 0.03,
     ])[es.phase]
     gripper = jnp.where((es.phase >= 2) & (es.phase <= 6), 1.0, -1.0)
+    if is_panda:
+        # A push holds phase 0 while it runs: over its start, down beside the object, across, and straight up
+        # again before the fingers open and turn to the pinch (turning low, they swept the book on).
+        stalled = (es.nudge >= 2) & (es.nudge <= 3) & (es.counter >= NUDGE_PATIENCE)
+        nudge_done = jnp.stack([
+            jnp.array(False),
+            (xy_err < NUDGE_XY_TOL) & (jnp.abs(err[2]) < 0.02) & (jnp.abs(rot_err[2]) < 0.1),
+            dist < TOL_FINE,
+            dist < TOL_COARSE,
+            ee[2] > travel - 0.03,
+        ])[es.nudge]
+        phase_done = phase_done & ~nudging
+        gripper = jnp.where(nudging, 1.0, gripper)
 
     key, k_noise = jax.random.split(es.key)
-    fine = (es.phase == 1) | (es.phase == 6) | waiting
+    fine = (es.phase == 1) | (es.phase == 6) | waiting | (nudging & (es.nudge >= 2))
     noise = jax.random.normal(k_noise, (6,)) * noise_scale * jnp.where(fine, 0.02, 0.08)
     trans = jnp.clip(err / ACTION_SCALE[:3] * (PANDA_GAIN if is_panda else 1.0), -1, 1)
     hold = jnp.array(False)
     if is_panda:
-        hold = (is_pick & (es.phase == 1) & (xy_err > DESCENT_XY_TOL) & (err[2] < 0) & (err[2] > -DESCENT_HOLD)
+        descent = jnp.where(nudging, es.nudge == 2, is_pick & (es.phase == 1))
+        hold = (descent & (xy_err > DESCENT_XY_TOL) & (err[2] < 0) & (err[2] > -DESCENT_HOLD)
                 & (es.counter < DESCENT_HOLD_STEPS))
         trans = trans.at[2].set(jnp.where(hold, 0.0, trans[2]))
         # A straight elbow is OSC_POSE's singular posture: with the hand held upright below the wrist, a pull
@@ -630,6 +733,15 @@ def _world_action(core: Core, data, task, es, noise_scale):
                           jnp.where((es.phase == 1) & ~phase_done, es.counter, 0)),
         release=jnp.where(phase_done & (es.phase == 6), ee, es.release),
         key=key)
+    if is_panda:
+        ended = nudging & nudge_done & (es.nudge == 4)
+        counting = nudging & (((es.nudge == 2) & (err[2] > -DESCENT_HOLD)) | (es.nudge == 3)) & ~nudge_done
+        same_stage = new.stage == stage_in          # a new stage (one the push itself made hold) starts afresh
+        new = new.replace(
+            nudge=jnp.where(ended | ~same_stage, 0, jnp.where(nudging & stalled, 4,
+                                                              jnp.where(nudging & nudge_done, es.nudge + 1, es.nudge))),
+            nudged=(es.nudged | ended) & same_stage,
+            counter=jnp.where(nudging, jnp.where(counting, es.counter + 1, 0), new.counter))
     return action.astype(jnp.float32), new
 
 
