@@ -317,12 +317,12 @@ def _slide_grasp(core: Core, data, task, k, grasp, length, half, ee_yaw):
     return points[c], yaw[c], score[c]
 
 
-def _nudge_plan(core: Core, data, task, k, grasp, pinch_yaw, obj_pos, obj_mat, half, top, push_z):
+def _nudge_plan(core: Core, data, task, k, grasp, pinch_yaw, obj_pos, obj_mat, half, top, nudge_z):
     """Whether and how the Panda pushes solid `k` before pinching it: the hand box, long along the fingers'
     travel, meets a tall neighbour in line with the pinch (the book beside the porcelain mug: it rested on the
     mug's rim, 3.5 cm above the book), and no slide or slant of the pinch escapes it. The push moves the object
     along the pinch's travel (yaw `pinch_yaw`), by the least of NUDGE_STEPS after which the pinch at the moved
-    grasp point has NUDGE_ROOM, with the closed fingers coming down NUDGE_GAP off its face at height `push_z`,
+    grasp point has NUDGE_ROOM, with the closed fingers coming down NUDGE_GAP off its face at height `nudge_z`,
     at most NUDGE_SHIFTS off the face's centre, and the hand box (turned across the push) clear of the rest at
     both ends of the push. Only a low object is pushed: the hand box, over it, clears its top (`top`, above its
     origin `obj_pos`), and the push stays below its half extent along the push (with friction about 1, a push
@@ -341,16 +341,16 @@ def _nudge_plan(core: Core, data, task, k, grasp, pinch_yaw, obj_pos, obj_mat, h
     pinch_at = grasp[None] + step[:, None] * way
     pinch_room = _grasp_room(core, data, task, k, pinch_at, jnp.broadcast_to(n, pinch_at.shape), grasp[2])
     start = grasp[None] - (extent + FINGER_HALF + NUDGE_GAP) * way + shift[:, None] * t[None]
-    start = start.at[:, 2].set(push_z)
+    start = start.at[:, 2].set(nudge_z)
     end = start + (step + NUDGE_GAP)[:, None] * way
     across = jnp.broadcast_to(t, start.shape)
     lean = NUDGE_LEAN_ROOM * way                      # the leaning hand box stands that much nearer the object
-    room_start = _grasp_room(core, data, task, k, start + lean, across, push_z, False)
-    room_end = _grasp_room(core, data, task, k, end + lean, across, push_z, False)
+    room_start = _grasp_room(core, data, task, k, start + lean, across, nudge_z, False)
+    room_end = _grasp_room(core, data, task, k, end + lean, across, nudge_z, False)
     ok = ((pinch_room >= NUDGE_ROOM) & (room_start > NUDGE_PUSHER_ROOM) & (room_end > NUDGE_PUSHER_ROOM)
           & (jnp.abs(shift) <= face + NUDGE_OVERHANG))
     c = jnp.argmin(jnp.where(ok, step + 0.5 * jnp.abs(shift), jnp.inf))
-    height = push_z - obj_pos[2]
+    height = nudge_z - obj_pos[2]
     low = (top < height + HAND_FLOOR - NUDGE_TOP_CLEAR) & (height < extent)
     return (hand_room[0] < NUDGE_BELOW) & low & ok.any(), start[c], end[c], pinch_yaw + np.pi / 2
 
@@ -551,14 +551,14 @@ def _world_action(core: Core, data, task, es, noise_scale):
     if is_panda:
         # A solid the hand box cannot come down to (a tall neighbour in line with the pinch) is pushed clear first,
         # once per stage, by the closed fingers (_nudge_plan); the plan is kept while it runs (the object moves).
-        push_z = obj_pos[2] + jnp.clip(0.55 * top, 0.014, 0.03)
-        want, push_from, push_to, push_yaw = _nudge_plan(core, data, task, k, grasp, pinch_yaw, obj_pos, obj_mat,
-                                                         half, top, push_z)
+        nudge_z = obj_pos[2] + jnp.clip(0.55 * top, 0.014, 0.03)
+        want, plan_from, plan_to, plan_yaw = _nudge_plan(core, data, task, k, grasp, pinch_yaw, obj_pos, obj_mat,
+                                                         half, top, nudge_z)
         begin = solid & ~held & ~done & (es.phase == 0) & (es.nudge == 0) & ~es.nudged & want
         es = es.replace(nudge=jnp.where(begin, 1, es.nudge),
-                        nudge_from=jnp.where(begin, push_from, es.nudge_from),
-                        nudge_to=jnp.where(begin, push_to, es.nudge_to),
-                        nudge_yaw=jnp.where(begin, push_yaw, es.nudge_yaw),
+                        nudge_from=jnp.where(begin, plan_from, es.nudge_from),
+                        nudge_to=jnp.where(begin, plan_to, es.nudge_to),
+                        nudge_yaw=jnp.where(begin, plan_yaw, es.nudge_yaw),
                         counter=jnp.where(begin, 0, es.counter))
         nudging = (es.nudge > 0) & ~done
     else:
@@ -662,9 +662,10 @@ def _world_action(core: Core, data, task, es, noise_scale):
         # a roll of phi past pi moves the wrist by 0.21 sin(phi) along the site's y: lean it outward
         roll_goal = roll_goal + jnp.where(solid & ~done, TILT_MAX * need * jnp.dot(ee_rot[:2, 1], out), 0.0)
         # a pushing hand leans its wrist the way it pushes (its hand box over the object, off what is behind it)
-        push_way = es.nudge_to[:2] - es.nudge_from[:2]
-        push_way = push_way / jnp.maximum(jnp.linalg.norm(push_way), 1e-6)
-        roll_goal = roll_goal + jnp.where(nudging & (es.nudge >= 2), NUDGE_LEAN * jnp.dot(ee_rot[:2, 1], push_way), 0.0)
+        nudge_way = es.nudge_to[:2] - es.nudge_from[:2]
+        nudge_way = nudge_way / jnp.maximum(jnp.linalg.norm(nudge_way), 1e-6)
+        roll_goal = roll_goal + jnp.where(nudging & (es.nudge >= 2), NUDGE_LEAN * jnp.dot(ee_rot[:2, 1], nudge_way),
+                                          0.0)
     rot_goal = jnp.stack([roll_goal, es.rot_bias[1], yaw_goal])
     # Yaw goals are the site's yaw plus a chosen turn, which may exceed half a turn (to spare joint 7 or to end
     # nearer the base): its error is that turn, not wrapped (wrapping would send a turn of pi either way).
