@@ -2,6 +2,7 @@
 
     nice -n 19 python -m geovla_jax.sim.tools.expert_report --suite=libero_goal --out=runs/expert
     python -m geovla_jax.sim.tools.expert_report --suite=libero_90 --inits=10 --tasks=0,1,2   # a quick look
+    python -m geovla_jax.sim.tools.expert_report --suite=libero_90 --robot=panda --batch=250 --tasks=33 --redo
     python -m geovla_jax.sim.tools.expert_report --readme=README.md     # README's tables from the committed reports
 
 Rolls the expert (`expert.run`, the generator's noise) on every (task, initial state k < --inits) of
@@ -116,6 +117,8 @@ def main(argv=None):
     p.add_argument("--inits", type=int, default=suites.NUM_INITS, help="initial states per task (0..k-1)")
     p.add_argument("--batch", type=int, default=50, help="worlds stepped together")
     p.add_argument("--tasks", default="", help="comma-separated task ids (default: all)")
+    p.add_argument("--redo", action="store_true",
+                   help="run --tasks again even where the resumed report has them (after an expert change)")
     p.add_argument("--seed", type=int, default=0, help="expert-noise seed")
     p.add_argument("--robot", default="hand", choices=("hand", "panda"), help="the robot the expert drives")
     p.add_argument("--out", default=os.path.join("runs", "expert"))
@@ -141,6 +144,10 @@ def main(argv=None):
             old = json.load(f)
         if old.get("settings") == settings:
             done, before = {int(k): v for k, v in old["tasks"].items()}, old.get("wall_s", 0.0)
+    if args.redo:
+        if not task_ids:
+            p.error("--redo needs --tasks (the tasks to run again)")
+        done = {k: v for k, v in done.items() if k not in task_ids}
     started = time.time()
 
     def save(rows):                          # wall_s adds up the runs that wrote this report
