@@ -111,6 +111,8 @@ DOOR_RADIUS = 0.1          # m: a hinge whose handle is farther than this from i
 DOOR_SETTLE = 0.06         # rad past its open threshold the Panda opens a door before letting go
 PUSH_AT = 0.5              # of a door's handle radius from its hinge: where the Panda pushes it shut (its face)
 PUSH_DROP = 0.06           # m below the handle's height the Panda's grip site pushes (the hand box under the top)
+SHELF_TILT = 1.3           # rad the Panda's hand rolls (its wrist out of the fixture's front) to set a solid under a board
+SHELF_IN = 0.03            # m inside a front-reached region's front bound the rolled hand sets a solid's origin
 TILT_MAX = 0.3             # rad the Panda's hand leans (about its fingers' travel, so the pads stay square to
 TILT_REACH = 0.36          # what they pinch) with its grip site this near the base (m, horizontal) ...
 TILT_RAMP = 0.04           # ... rising from 0 over this much nearer: the wrist stands out from the shoulder.
@@ -475,6 +477,15 @@ def _world_action(core: Core, data, task, es, noise_scale):
     carry = jnp.where(held, ee - obj_pos, obj_mat @ grasp_local)
     place = dest + carry + jnp.array([0.0, 0.0, DROP])
     front = d_mat @ jnp.array([0.0, -1.0, 0.0])
+    under_board = task.goal_front[g] & is_pick & is_panda
+    if is_panda:
+        dest = dest + jnp.where(under_board, task.goal_half[g, 1] - SHELF_IN, 0.0) * front
+        place = place + jnp.where(under_board, task.goal_half[g, 1] - SHELF_IN, 0.0) * front
+        # rolled, the held solid's lowest corner hangs below its origin: set that corner, not the origin, down
+        size = task.slot_size[k, 0]
+        centre = obj_mat @ jnp.array([0.0, 0.0, size[2]])
+        hang = jnp.maximum(jnp.sum(jnp.abs(obj_mat[2]) * size) - centre[2], 0.0)
+        place = place + jnp.where(under_board & held, jnp.array([0.0, 0.0, 1.0]) * hang, 0.0)
     pre = jnp.where(task.goal_front[g], place + FRONT_CLEAR * front, place + jnp.array([0.0, 0.0, HOVER]))
     below = jnp.maximum(carry[2], 0.0)
     clear = task.clear_z + CLEAR
@@ -599,7 +610,7 @@ def _world_action(core: Core, data, task, es, noise_scale):
         fits_across = (half[1] <= task.goal_half[g, 0]) & (half[0] <= task.goal_half[g, 1])
         cross = ((onto | (into_fixture & fits_across)) & ~square & (place_room[0] < RIM_CLEAR)
                  & (place_room[1] > place_room[0]))
-        align_goal = jnp.where(cross, across_goal, align_goal)
+        align_goal = jnp.where(cross | (under_board & ~use_rim), across_goal, align_goal)
     carrying = is_pick & (es.phase >= 3) & (es.phase <= 6)
     if is_panda:
         # The Panda turns a carried object once it is up at travel height, and in place before carrying it on
@@ -661,6 +672,8 @@ def _world_action(core: Core, data, task, es, noise_scale):
         need = jnp.clip((TILT_REACH - jnp.linalg.norm(radial)) / TILT_RAMP, 0.0, 1.0)
         # a roll of phi past pi moves the wrist by 0.21 sin(phi) along the site's y: lean it outward
         roll_goal = roll_goal + jnp.where(solid & ~done, TILT_MAX * need * jnp.dot(ee_rot[:2, 1], out), 0.0)
+        rolled = under_board & (es.phase >= 4) & (es.phase <= 8) & ~done
+        roll_goal = roll_goal + jnp.where(rolled, SHELF_TILT * jnp.dot(ee_rot[:2, 1], front[:2]), 0.0)
         # a pushing hand leans its wrist the way it pushes (its hand box over the object, off what is behind it)
         nudge_way = es.nudge_to[:2] - es.nudge_from[:2]
         nudge_way = nudge_way / jnp.maximum(jnp.linalg.norm(nudge_way), 1e-6)
@@ -678,7 +691,7 @@ def _world_action(core: Core, data, task, es, noise_scale):
         es.counter >= wait,
         jnp.where(is_pick, ee[2] > travel - 0.02, manip_done),
         ~is_pick | ((xy_err < TOL_COARSE) & (jnp.abs(err[2]) < 0.02) & (jnp.abs(rot_err[2]) < 0.1)),
-        ~is_pick | (dist < TOL_COARSE),
+        ~is_pick | ((dist < TOL_COARSE) & (~under_board | (jnp.abs(rot_err[0]) < 0.1))),
         ~is_pick | (dist < TOL_FINE) | (is_panda & (es.counter >= PLACE_PATIENCE) & (dist < PLACE_NEAR)),
         es.counter >= wait,
         dist < TOL_COARSE,
