@@ -151,6 +151,7 @@ def main(argv=None):
     started = time.time()
 
     def save(rows):                          # wall_s adds up the runs that wrote this report
+        rows = {k: rows[k] for k in sorted(rows, key=int)}      # task order whatever order they ran in
         write_json(path, dict(settings=settings, device=str(jax.devices()[0].device_kind), tasks=rows,
                               wall_s=round(before + time.time() - started, 1)))
 
