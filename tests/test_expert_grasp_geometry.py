@@ -314,3 +314,48 @@ def test_a_drawer_handle_is_taken_along_its_bar_where_the_hand_box_clears_a_bott
 
     reach, handle, rot = reach_with_bottle_at(-0.4, 0.3)     # far off
     np.testing.assert_allclose(rot.T @ (reach - handle), (0.0, -expert.HANDLE_STANDOFF, 0.0), atol=1e-6)
+
+
+def test_a_hand_holding_an_object_takes_no_handle_but_keeps_one_it_took():
+    """libero_90 25 (the black bowl onto the cabinet, the bottom drawer open beside it): lifting the bowl, the
+    closed fingers passed within GRASP_RADIUS of the drawer's bar, the connect switched on and the drawer held
+    the bowl down. Here the cabinet is set so the bar lies 2 cm in front of the grip site, the fingers closed."""
+    env = env_lib.make_env("libero_90", image_size=32, robot="panda")
+    core = env.core_of("KITCHEN_SCENE4")
+    tables, rows = env.task_tables("KITCHEN_SCENE4")
+    task = jax.tree.map(lambda v: jnp.asarray(v[rows[25]]), tables)
+    idx, arts = core.index, core.arts
+    k = int(task.goal_slot[0])                               # the bowl's slot
+    model = copy.deepcopy(core.model)
+    data = mujoco.MjData(model)
+    a, cabinet = 2, int(arts.owner_body[0])                  # the bottom drawer, opened 0.15 m
+    data.qpos[arts.qpos[a]] = 0.15
+    mujoco.mj_kinematics(model, data)
+    site = data.site_xpos[idx.robot.site].copy()
+    handle = data.xpos[arts.body[a]] + data.xmat[arts.body[a]].reshape(3, 3) @ arts.handle[a]
+    model.body_pos[cabinet] += site + np.array([0.0, 0.02, 0.0]) - handle
+    rob = idx.robot
+    data.ctrl[rob.finger_act] = 0.0                          # the servos closing ...
+    data.qpos[rob.finger_qpos] = (0.02, -0.02)               # ... on something 4 cm wide
+
+    def grasp(bowl_at, close=True, taken=False):
+        q = int(idx.slot_qpos[k])
+        data.qpos[q:q + 3] = bowl_at
+        data.qpos[q + 3:q + 7] = (1.0, 0.0, 0.0, 0.0)
+        data.eq_active[:] = 0
+        data.eq_active[idx.art_eq[a]] = taken
+        mujoco.mj_kinematics(model, data)
+        d = types.SimpleNamespace(
+            qpos=jnp.asarray(data.qpos), ctrl=jnp.asarray(data.ctrl), eq_active=jnp.asarray(data.eq_active),
+            xpos=jnp.asarray(data.xpos), xmat=jnp.asarray(data.xmat.reshape(-1, 3, 3)),
+            site_xpos=jnp.asarray(data.site_xpos), site_xmat=jnp.asarray(data.site_xmat))
+        return np.asarray(core.handle_grasp(d, task, jnp.asarray(close))).tolist()
+
+    in_hand = site - np.array([0.0, 0.0, float(task.slot_grasp[k, 2])])   # the site at the bowl's grasp point
+    far = site + np.array([0.0, -0.4, 0.0])
+    bottom = [i == a for i in range(len(idx.art_eq))]
+    none = [False] * len(idx.art_eq)
+    assert grasp(far) == bottom                              # empty fingers closing by the bar take it
+    assert grasp(in_hand) == none                            # fingers holding the bowl do not
+    assert grasp(far, close=False) == none
+    assert grasp(in_hand, taken=True) == bottom              # a handle already taken stays taken

@@ -293,6 +293,21 @@ class Core:
             return osc.site_pose(data, self.index.robot)
         return data.xpos[self.index.hand_body], data.xmat[self.index.hand_body]
 
+    def handle_grasp(self, data, task, close):
+        """[A] which handle's connect is on after this control step (the Panda): one taken stays on while the
+        gripper is closed; else the nearest within GRASP_RADIUS of the grip site (of a drawer's bar) switches
+        on as it closes, unless the fingers hold an object (lifting a bowl beside an open drawer, the closed
+        fingers passed within reach of its bar, and the drawer held the bowl down)."""
+        idx = self.index
+        site_pos, _ = self.grip_site(data)
+        dist = handle_distance(site_pos, self.handle_points(data), data.xmat[idx.art_body][:, :, 0],
+                               self.arts.handle_span)
+        active = data.eq_active[idx.art_eq]
+        nearest = jnp.argmin(dist)
+        holding = predicates.held(data, idx, task).any()
+        take = jax.nn.one_hot(nearest, len(idx.art_body), dtype=bool) & (dist[nearest] < GRASP_RADIUS) & ~holding
+        return jnp.where(active.any(), active, take) & close
+
     def _step_panda(self, data, fields, task, ctl, action):
         """One control step of the Panda: a handle grasp switched on or off, then OSC_POSE's substeps."""
         idx = self.index
@@ -300,13 +315,9 @@ class Core:
         site_pos, site_rot = self.grip_site(data)
         close = a[6] > 0
         if len(idx.art_eq):
-            ab = idx.art_body
             handles = self.handle_points(data)
-            dist = handle_distance(site_pos, handles, data.xmat[ab][:, :, 0], self.arts.handle_span)
             active = data.eq_active[idx.art_eq]
-            nearest = jnp.argmin(dist)
-            new = jnp.where(active.any(), active,
-                            jax.nn.one_hot(nearest, len(ab), dtype=bool) & (dist[nearest] < GRASP_RADIUS)) & close
+            new = self.handle_grasp(data, task, close)
             # The connect holds the handle where it is relative to the gripper when it switches on (the
             # site closes a little in front of it): write that anchor now, so nothing jumps.
             g = idx.hand_body

@@ -15,7 +15,9 @@ height clears the tallest static thing in the scene with the carried object. A g
 take (or an object lost on the way) sends the stage back to phase 0; a stage whose row already holds
 is skipped, and after the last stage a row that does not hold is done again. With the Panda, a low
 solid whose pinch leaves the hand box no room beside a tall neighbour is first pushed clear by the closed
-fingers while phase 0 holds (ExpertState.nudge, _nudge_plan). Diversity comes from
+fingers while phase 0 holds (ExpertState.nudge, _nudge_plan); into a region under a board (a shelf's), it
+rolls its hand SHELF_TILT about the fingers' travel, the wrist out of the front, from the carry until it
+backs out (upright, the hand is taller than the compartment). Diversity comes from
 per-episode noise (travel height, grasp offset, orientation wobble) and Gaussian action noise, all
 drawn from the expert's rng.
 """
@@ -111,8 +113,8 @@ DOOR_RADIUS = 0.1          # m: a hinge whose handle is farther than this from i
 DOOR_SETTLE = 0.06         # rad past its open threshold the Panda opens a door before letting go
 PUSH_AT = 0.5              # of a door's handle radius from its hinge: where the Panda pushes it shut (its face)
 PUSH_DROP = 0.06           # m below the handle's height the Panda's grip site pushes (the hand box under the top)
-SHELF_TILT = 1.3           # rad the Panda's hand rolls (its wrist out of the fixture's front) to set a solid under a board
-SHELF_IN = 0.03            # m inside a front-reached region's front bound the rolled hand sets a solid's origin
+SHELF_TILT = 1.3           # rad the Panda's hand rolls (the wrist out of the front) into a region under a board
+SHELF_IN = 0.03            # m inside that region's front bound the rolled hand sets the object's origin
 TILT_MAX = 0.3             # rad the Panda's hand leans (about its fingers' travel, so the pads stay square to
 TILT_REACH = 0.36          # what they pinch) with its grip site this near the base (m, horizontal) ...
 TILT_RAMP = 0.04           # ... rising from 0 over this much nearer: the wrist stands out from the shoulder.
@@ -479,9 +481,11 @@ def _world_action(core: Core, data, task, es, noise_scale):
     front = d_mat @ jnp.array([0.0, -1.0, 0.0])
     under_board = task.goal_front[g] & is_pick & is_panda
     if is_panda:
-        dest = dest + jnp.where(under_board, task.goal_half[g, 1] - SHELF_IN, 0.0) * front
-        place = place + jnp.where(under_board, task.goal_half[g, 1] - SHELF_IN, 0.0) * front
-        # rolled, the held solid's lowest corner hangs below its origin: set that corner, not the origin, down
+        # Rolled into a region under a board (SHELF_TILT), the stretched arm stopped 4 cm short of the region's
+        # centre: the object goes SHELF_IN inside its front bound, and its lowest corner, hanging below its
+        # origin as it is rolled, is what comes down to the surface.
+        inset = jnp.where(under_board, task.goal_half[g, 1] - SHELF_IN, 0.0) * front
+        dest, place = dest + inset, place + inset
         size = task.slot_size[k, 0]
         centre = obj_mat @ jnp.array([0.0, 0.0, size[2]])
         hang = jnp.maximum(jnp.sum(jnp.abs(obj_mat[2]) * size) - centre[2], 0.0)
@@ -610,6 +614,8 @@ def _world_action(core: Core, data, task, es, noise_scale):
         fits_across = (half[1] <= task.goal_half[g, 0]) & (half[0] <= task.goal_half[g, 1])
         cross = ((onto | (into_fixture & fits_across)) & ~square & (place_room[0] < RIM_CLEAR)
                  & (place_room[1] > place_room[0]))
+        # A solid set under a board stands across too: its pinch's travel along the front, about which the hand
+        # rolls its box out of the fixture.
         align_goal = jnp.where(cross | (under_board & ~use_rim), across_goal, align_goal)
     carrying = is_pick & (es.phase >= 3) & (es.phase <= 6)
     if is_panda:
@@ -672,6 +678,7 @@ def _world_action(core: Core, data, task, es, noise_scale):
         need = jnp.clip((TILT_REACH - jnp.linalg.norm(radial)) / TILT_RAMP, 0.0, 1.0)
         # a roll of phi past pi moves the wrist by 0.21 sin(phi) along the site's y: lean it outward
         roll_goal = roll_goal + jnp.where(solid & ~done, TILT_MAX * need * jnp.dot(ee_rot[:2, 1], out), 0.0)
+        # into a region under a board, from the carry until it has backed out: the wrist out of the front
         rolled = under_board & (es.phase >= 4) & (es.phase <= 8) & ~done
         roll_goal = roll_goal + jnp.where(rolled, SHELF_TILT * jnp.dot(ee_rot[:2, 1], front[:2]), 0.0)
         # a pushing hand leans its wrist the way it pushes (its hand box over the object, off what is behind it)
