@@ -15,9 +15,9 @@ height clears the tallest static thing in the scene with the carried object. A g
 take (or an object lost on the way) sends the stage back to phase 0; a stage whose row already holds
 is skipped, and after the last stage a row that does not hold is done again. With the Panda, a low
 solid whose pinch leaves the hand box no room beside a tall neighbour is first pushed clear by the closed
-fingers while phase 0 holds (ExpertState.nudge, _nudge_plan); into a region under a board (a shelf's), it
-rolls its hand SHELF_TILT about the fingers' travel, the wrist out of the front, from the carry until it
-backs out (upright, the hand is taller than the compartment). Diversity comes from
+fingers while phase 0 holds (ExpertState.nudge, _nudge_plan); into a region under a board (a shelf's,
+the microwave's top) it rolls its hand SHELF_TILT about the fingers' travel, the wrist out of the front,
+from the carry until it backs out (upright, the hand is taller than the opening). Diversity comes from
 per-episode noise (travel height, grasp offset, orientation wobble) and Gaussian action noise, all
 drawn from the expert's rng.
 """
