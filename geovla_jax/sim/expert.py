@@ -486,10 +486,9 @@ def _world_action(core: Core, data, task, es, noise_scale):
         # origin as it is rolled, is what comes down to the surface.
         inset = jnp.where(under_board, task.goal_half[g, 1] - SHELF_IN, 0.0) * front
         dest, place = dest + inset, place + inset
-        size = task.slot_size[k, 0]
-        centre = obj_mat @ jnp.array([0.0, 0.0, size[2]])
-        hang = jnp.maximum(jnp.sum(jnp.abs(obj_mat[2]) * size) - centre[2], 0.0)
-        place = place + jnp.where(under_board & held, jnp.array([0.0, 0.0, 1.0]) * hang, 0.0)
+        size = task.slot_size[k, 0]                      # half extents, the box's centre size[2] above its origin
+        hang = jnp.maximum(jnp.sum(jnp.abs(obj_mat[2]) * size) - obj_mat[2, 2] * size[2], 0.0)
+        place = place.at[2].add(jnp.where(under_board & held, hang, 0.0))
     pre = jnp.where(task.goal_front[g], place + FRONT_CLEAR * front, place + jnp.array([0.0, 0.0, HOVER]))
     below = jnp.maximum(carry[2], 0.0)
     clear = task.clear_z + CLEAR
