@@ -111,6 +111,16 @@ def write_readme(readme: str, reports: str = REPORTS) -> str:
     return readme
 
 
+def resumed_rows(old: dict | None, settings: dict, redo=()) -> tuple[dict, dict, float]:
+    """(rows kept in the file, rows not to rerun, seconds already spent) from a previous report `old` (None, or
+    one with other settings: nothing resumes). A task named in `redo` runs again, but its old row stays in the
+    file until the new one replaces it, so a --redo cut short by a time limit loses no task it did not reach."""
+    if old is None or old.get("settings") != settings:
+        return {}, {}, 0.0
+    kept = {int(k): v for k, v in old["tasks"].items()}
+    return kept, {k: v for k, v in kept.items() if k not in set(redo)}, old.get("wall_s", 0.0)
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--suite", choices=suites.SUITES)
@@ -138,16 +148,13 @@ def main(argv=None):
     settings = dict(suite=args.suite, inits=args.inits, seed=args.seed, batch=args.batch)
     if args.robot != "hand":                 # hand reports keep their settings (and so their resume key)
         settings["robot"] = args.robot
-    done, before = {}, 0.0
+    if args.redo and not task_ids:
+        p.error("--redo needs --tasks (the tasks to run again)")
+    old = None
     if os.path.exists(path):
         with open(path) as f:
             old = json.load(f)
-        if old.get("settings") == settings:
-            done, before = {int(k): v for k, v in old["tasks"].items()}, old.get("wall_s", 0.0)
-    if args.redo:
-        if not task_ids:
-            p.error("--redo needs --tasks (the tasks to run again)")
-        done = {k: v for k, v in done.items() if k not in task_ids}
+    kept, done, before = resumed_rows(old, settings, task_ids if args.redo else ())
     started = time.time()
 
     def save(rows):                          # wall_s adds up the runs that wrote this report
@@ -155,7 +162,7 @@ def main(argv=None):
         write_json(path, dict(settings=settings, device=str(jax.devices()[0].device_kind), tasks=rows,
                               wall_s=round(before + time.time() - started, 1)))
 
-    rows = dict(done)
+    rows = dict(kept)
 
     def on_task(row, seconds):
         rows[row["task_id"]] = row
@@ -163,8 +170,8 @@ def main(argv=None):
         print(f"{args.suite}[{row['task_id']}] {row['successes']}/{row['episodes']} {row['instruction']}"
               f"{'  failed inits ' + str(row['failed_inits']) if row['failed_inits'] else ''}", flush=True)
 
-    rows = run_suite(args.suite, args.inits, args.batch, args.seed, task_ids, done=done, on_task=on_task,
-                     robot=args.robot)
+    rows.update(run_suite(args.suite, args.inits, args.batch, args.seed, task_ids, done=done, on_task=on_task,
+                          robot=args.robot))
     save(rows)
     text = table(args.suite, rows)
     with open(os.path.join(args.out, f"{args.suite}.md"), "w") as f:
