@@ -141,8 +141,9 @@ def test_a_square_turn_gives_up_the_nearest_site_when_the_hand_box_would_meet_a_
 def test_a_rim_pinch_is_the_nearest_the_base_outside_the_arms_inner_reach_and_room_comes_first():
     """Pinches near the base (the black bowl on the stove): those inside REACH_MIN (where the arm folds onto joint
     4's limit) lose to the nearest one outside it; with every one inside, the least inside is taken; with every
-    one outside, simply the nearest; one with room beats one without, wherever it is; and where the fingers lack
-    room at every wall, the hand box's room counts too, more than its distance."""
+    one outside, simply the nearest; one with room beats one without, wherever it is, and fingers with a little
+    room beat fingers on something, whatever the hand box's; where the fingers lack room at every wall, the hand
+    box's room counts too, more than its distance."""
     base = jnp.array([0.24, 0.30, 0.34, 0.37])               # four candidates' distances from the base
     room = jnp.full(4, expert.RIM_CLEAR)
     allowed = jnp.ones(4, bool)
@@ -158,7 +159,12 @@ def test_a_rim_pinch_is_the_nearest_the_base_outside_the_arms_inner_reach_and_ro
     # roomy only at the third, which is 4 cm farther than the nearest
     far = jnp.array([0.532, 0.55, 0.573, 0.58])
     cramped = jnp.array([0.0, 0.0, 0.002, 0.0])
-    assert choice(cramped, far, hand=cramped) == 0                               # no roomier hand box: nearest
+    assert choice(cramped, far, hand=cramped) == 2            # the one wall whose fingers land on nothing
+    assert choice(cramped.at[2].set(0.0), far, hand=cramped.at[2].set(0.0)) == 0   # none: the nearest
+    # the bowl by the cream cheese (libero_goal 8): the hand box roomy at a wall whose outer finger is on the
+    # cheese, a wall with 4 mm for the fingers (and as little for the hand box) beside it
+    assert choice(jnp.array([0.0, 0.0043]), jnp.array([0.557, 0.557]), ok=jnp.ones(2, bool),
+                  hand=jnp.array([0.038, 0.0043])) == 1
     assert choice(cramped, far, hand=jnp.array([0.0, 0.0, 0.035, 0.019])) == 2   # the roomy hand box
     assert choice(jnp.zeros(4), far, hand=jnp.zeros(4)) == 0
     # the bowl between the wine bottle and the open top drawer (libero_goal 3): no finger room anywhere; the
@@ -359,3 +365,20 @@ def test_a_hand_holding_an_object_takes_no_handle_but_keeps_one_it_took():
     assert grasp(in_hand) == none                            # fingers holding the bowl do not
     assert grasp(far, close=False) == none
     assert grasp(in_hand, taken=True) == bottom              # a handle already taken stays taken
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.7, 2.0, -2.5])
+def test_the_lean_turns_a_down_pointing_hand_about_the_world_axis_whatever_its_yaw(yaw):
+    """The Euler increments of expert.lean_about equal the world-frame turn about the horizontal axis, for any
+    yaw of the fingers (the rim pinch near the base took its lean from them), and the wrist moves outward."""
+    from geovla_jax.sim import action_frames
+    out = np.array([0.8, -0.6, 0.0])
+    axis = np.array([-out[1], out[0], 0.0])
+    angle = 0.1
+    rot0 = np.asarray(action_frames.euler_matrix(jnp.array([np.pi, 0.0, yaw])))
+    d_roll, d_pitch = expert.lean_about(jnp.asarray(axis), angle, jnp.asarray(rot0))
+    leaned = np.asarray(action_frames.euler_matrix(jnp.array([np.pi + d_roll, d_pitch, yaw])))
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    turn = np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k           # Rodrigues
+    np.testing.assert_allclose(leaned, turn @ rot0, atol=3e-3)                    # first order in the angle
+    assert (-leaned[:, 2]) @ out == pytest.approx(np.sin(angle), abs=1e-3)       # the wrist (above the site) out

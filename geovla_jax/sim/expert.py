@@ -121,6 +121,7 @@ TILT_RAMP = 0.04           # ... rising from 0 over this much nearer: the wrist 
                            # Upright there, joint 4 sat at its folded limit, a descent stalled (the salad dressing,
                            # 0.24 m out) or the arm drifted along its self-motion into joints 5 and 6's limits
                            # (the red mug, 0.31 m out)
+RIM_LEAN = TILT_MAX        # rad a walled object's pinch leans there, about the horizontal tangent (see below)
 HAND_CLEARANCE = 0.025     # m: an object may reach this far above the Panda's grip site before it meets the
                            # hand box (0.031 m above the site), so tall objects are grasped near their top
 
@@ -136,6 +137,7 @@ PAD_SPAN = (-0.0044, 0.0116)  # m: the finger pads' extent in height about the g
 RIM_CLEAR = 0.03            # m of clearance around the hand that counts as free
 HAND_ROOM_WEIGHT = 3.0      # cm of distance from the base a cm of the hand box's own room is worth (rim_choice)
 RIM_SLIDE = 5               # grasp points per wall, spread along it
+RIM_HIT_COST = 1.0          # m of score a pinch loses where the open fingers land on something (room 0)
 RIM_END = 0.026             # m the outermost point keeps from the wall's end (mid-plane of the wall across):
                             # the finger's half width, that wall's half thickness and the descent's tolerance
                             # (a fingertip landed on the top of the wall across and the descent stalled there)
@@ -260,9 +262,12 @@ def rim_choice(clear, hand_clear, base, allowed):
     cm of the hand box's own room HAND_ROOM_WEIGHT cm (it tells apart pinches whose fingers all have little: a
     bowl between a wine bottle, a plate and the cream cheese, where the one nearest the base put the hand box
     against the bottle; the bowl between the bottle and the open top drawer, where it rested on the drawer),
-    and each cm nearer the base than REACH_MIN costs as much as a cm of room."""
+    and each cm nearer the base than REACH_MIN costs as much as a cm of room. A pinch whose open fingers have no
+    room at all loses to any that has some, however little (the hand box's room had taken the bowl's wall whose
+    outer finger came down on the cream cheese, over one with 4 mm, and the descent stopped on the cheese)."""
     reach = base + 10 * jnp.maximum(REACH_MIN - base, 0.0)
     score = 10 * jnp.minimum(clear, RIM_CLEAR) + HAND_ROOM_WEIGHT * jnp.minimum(hand_clear, RIM_CLEAR) - reach
+    score = score - RIM_HIT_COST * (clear <= 0)
     return jnp.argmax(jnp.where(allowed, score, -jnp.inf))
 
 
@@ -410,6 +415,14 @@ def _square_turn(delta, q7, carry, dest, base, room_at=None):
     if room_at is not None:
         cost = cost + 10.0 * jnp.maximum(RIM_CLEAR - room_at(site_xy, options), 0.0)
     return options[jnp.argmin(cost)]
+
+
+def lean_about(axis, angle, ee_rot):
+    """(roll, pitch) increments of the site's xyz Euler angles that turn a down-pointing hand by `angle` about the
+    horizontal world `axis`, whatever its yaw (to first order): the axis split between the site's x, which roll
+    turns about, and its y, opposite to pitch's axis there. A lean about the fingers' travel alone does nothing
+    when the travel lies across the lean."""
+    return angle * jnp.dot(axis, ee_rot[:, 0]), -angle * jnp.dot(axis, ee_rot[:, 1])
 
 
 def _world_action(core: Core, data, task, es, noise_scale):
@@ -685,7 +698,15 @@ def _world_action(core: Core, data, task, es, noise_scale):
         nudge_way = nudge_way / jnp.maximum(jnp.linalg.norm(nudge_way), 1e-6)
         roll_goal = roll_goal + jnp.where(nudging & (es.nudge >= 2), NUDGE_LEAN * jnp.dot(ee_rot[:2, 1], nudge_way),
                                           0.0)
-    rot_goal = jnp.stack([roll_goal, es.rot_bias[1], yaw_goal])
+    pitch_goal = es.rot_bias[1]
+    if is_panda:
+        # A walled object near the base: the hand leans about the horizontal tangent (roll and pitch as the site's
+        # axes share it), its wrist out. Upright there the forearm stood vertical over the hand (joint 6 near pi,
+        # joints 5 and 7 about one axis): joint 5 drifted and drove joint 7 into its stop (a bowl on the stove).
+        tangent = jnp.stack([-out[1], out[0], 0.0])
+        d_roll, d_pitch = lean_about(tangent, jnp.where(use_rim & is_pick & ~done, RIM_LEAN * need, 0.0), ee_rot)
+        roll_goal, pitch_goal = roll_goal + d_roll, pitch_goal + d_pitch
+    rot_goal = jnp.stack([roll_goal, pitch_goal, yaw_goal])
     # Yaw goals are the site's yaw plus a chosen turn, which may exceed half a turn (to spare joint 7 or to end
     # nearer the base): its error is that turn, not wrapped (wrapping would send a turn of pi either way).
     rot_err = _wrap(rot_goal - ee_rpy, 2 * np.pi).at[2].set(yaw_goal - ee_rpy[2])
