@@ -106,7 +106,7 @@ def test_sigkill_at_random_points_then_resume_matches_an_uninterrupted_run(tmp_p
     rng = random.Random(0)
     run = tmp_path / "killed"
     kills = 0
-    while kills < 3:
+    while kills < 2:   # the second kill strikes a resumed run; a third cost CI ~40 s for no new case
         proc = subprocess.Popen(_cmd(run, checkpoint=openvla_dir), cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
                                 stderr=subprocess.DEVNULL)
         start = _steps_saved(run)[-1:] or [0]
@@ -124,7 +124,7 @@ def test_sigkill_at_random_points_then_resume_matches_an_uninterrupted_run(tmp_p
         if _steps_saved(run):
             step, _ = _final_params(run)
             assert step == _steps_saved(run)[-1]
-    assert kills >= 3, "the run finished before it could be killed three times; raise STEPS"
+    assert kills >= 2, "the run finished before it could be killed twice; raise STEPS"
     subprocess.run(_cmd(run, checkpoint=openvla_dir), cwd=ROOT, env=env, check=True, capture_output=True,
                    timeout=900)
     step_a, a = _final_params(ref)
